@@ -1,0 +1,30 @@
+"""svbrdf-pipeline: photographs of a real object -> a USD asset with a spatially varying BRDF.
+
+Importing the package registers the project's USD plugins (the ``LafortuneSVBRDFAPI`` schema).
+This must happen before anything opens a USD stage: plugins registered after the schema
+registry has been built are silently ignored, so this module does it first and nothing else.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+__version__ = "0.1.0"
+
+
+def _plugin_dirs() -> list[Path]:
+    """Where ``plugins/usd`` is: inside an installed wheel, or at the top of a checkout."""
+    here = Path(__file__).resolve().parent
+    return [here / "_plugins" / "usd", here.parent / "plugins" / "usd"]
+
+
+def _register_usd_plugins() -> Path | None:
+    from pxr import Plug
+
+    for folder in _plugin_dirs():
+        if (folder / "plugInfo.json").is_file():
+            Plug.Registry().RegisterPlugins([str(folder)])
+            return folder
+    return None
+
+
+USD_PLUGIN_DIR = _register_usd_plugins()

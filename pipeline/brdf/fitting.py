@@ -1,0 +1,597 @@
+"""Fitting Lafortune BRDFs to lumitexels (seed sections 5.2 and 6.1).
+
+We fit radiance, not BRDF values: the residual of a sample is ``Delta = f_r(u, v) u_z - r``
+(RGB), which weights every sample by its irradiance cosine as the measurement does.
+
+Error (seed eq. 1), per lumitexel L::
+
+    E_f(L) = 1/|L| sum_samples  s I(Delta)^2 + D(Delta)^2
+
+* intensity term ``I(Delta) = sqrt(3) mean_c(Delta_c)`` - the component of Delta along the grey
+  axis (1, 1, 1)/sqrt(3), i.e. a brightness error;
+* colour term ``D(Delta) = |Delta - I(Delta) (1,1,1)/sqrt(3)|`` - the component orthogonal
+  to the grey axis, i.e. a chromaticity error;
+* weight ``s`` (``intensity_weight``, default 2): brightness errors count double, chromaticity
+  is the noisier signal on real cameras (demosaicing, white balance).
+
+Because the two terms are orthogonal projections, ``E = Delta^T M Delta`` with the 3x3 matrix
+``M = s G + (Id - G)``, ``G = 11^T / 3`` (:func:`error_matrix`): the error stays a quadratic
+form, so everything is a weighted least-squares problem; ``s = 1`` is plain RGB least squares.
+
+Optimisation: nlopt LD_SLSQP with the analytic gradient (from the analytic Jacobian of
+:mod:`pipeline.brdf.lafortune`), the box bounds of that module and its non-linear lobe energy
+bound. Internally the exponent is optimised as ``log N`` (N spans 1..10000; in log space a step
+means the same relative lobe-width change everywhere). Starts: the given initial BRDF (e.g. the
+average BRDF, as the seed does) or, without one, a data-driven rho_d plus a few exponent starts
+(``N`` = 3, 12, 50, 200, 1000 with a lobe height matched to the observed highlights), each run
+briefly; the best continues. Covariance after the fit: Gauss-Newton ``(J^T M J)^-1 sigma^2``.
+
+All kernels work on the full sample arrays plus ``sel`` (indices of the lumitexels to use), so
+subsets never copy samples.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import nlopt
+import numpy as np
+from numba import njit, prange
+
+from . import lafortune as lf
+
+DEFAULT_INTENSITY_WEIGHT = 2.0
+EXPONENT_STARTS = (3.0, 12.0, 50.0, 200.0, 1000.0)
+_BLOCKS = 64  # reduction blocks of the parallel kernels (>> cores, keeps the result deterministic)
+
+
+def error_matrix(intensity_weight: float = DEFAULT_INTENSITY_WEIGHT) -> np.ndarray:
+    """``M = s G + (Id - G)`` with ``G = 11^T/3``: eq. 1 as ``Delta^T M Delta``; (3, 3) float64."""
+    g = np.full((3, 3), 1.0 / 3.0)
+    return intensity_weight * g + (np.eye(3) - g)
+
+
+def _sel(offsets, sel):
+    if sel is None:
+        return np.arange(len(offsets) - 1, dtype=np.int64)
+    return np.ascontiguousarray(sel, dtype=np.int64)
+
+
+def sample_rows(offsets: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """Row indices of all samples of the lumitexels ``sel`` (in order), (n_rows,) int64."""
+    sel = np.asarray(sel, dtype=np.int64)
+    start = offsets[sel]
+    length = offsets[sel + 1] - start
+    total = int(length.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    base = np.repeat(start - np.concatenate([[0], np.cumsum(length)[:-1]]), length)
+    return base + np.arange(total, dtype=np.int64)
+
+
+# --------------------------------------------------------------------------- numba kernels
+@njit(parallel=True, cache=True, fastmath=False)
+def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
+    """Weighted SSE of ``pred_L = sum_j t[L, j] f_j u_z`` and its gradient wrt ``params``.
+
+    params (m, 3, P) f8; t (n_sel, m) f8; returns (sse, grad (m, 3, P), sample count).
+    """
+    m, _, p = params.shape
+    n_sel = sel.shape[0]
+    nb = min(_BLOCKS, max(n_sel, 1))
+    acc_e = np.zeros(nb)
+    acc_n = np.zeros(nb)
+    acc_g = np.zeros((nb, m, 3, p))
+    for b in prange(nb):
+        jac = np.zeros((m, 3, p))
+        val = np.zeros((m, 3))
+        res = np.zeros(3)
+        lo = b * n_sel // nb
+        hi = (b + 1) * n_sel // nb
+        for li in range(lo, hi):
+            lum = sel[li]
+            for s in range(offsets[lum], offsets[lum + 1]):
+                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
+                dz = u[s, 2] * v[s, 2]
+                uz = u[s, 2]
+                for c in range(3):
+                    res[c] = -r[s, c]
+                for j in range(m):
+                    tj = t[li, j]
+                    if tj == 0.0:
+                        continue
+                    for c in range(3):
+                        if want_grad:
+                            val[j, c] = lf.radiance_jacobian_row(params[j], c, dxy, dz, uz, jac[j, c])
+                        else:
+                            val[j, c] = lf.brdf_value(params[j], c, dxy, dz) * uz
+                        res[c] += tj * val[j, c]
+                e = 0.0
+                for c in range(3):
+                    w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
+                    e += res[c] * w
+                    if want_grad:
+                        for j in range(m):
+                            tj = t[li, j]
+                            if tj == 0.0:
+                                continue
+                            for q in range(p):
+                                acc_g[b, j, c, q] += 2.0 * tj * w * jac[j, c, q]
+                acc_e[b] += e
+                acc_n[b] += 1.0
+    grad = np.zeros((m, 3, p))
+    for b in range(nb):
+        grad += acc_g[b]
+    return acc_e.sum(), grad, acc_n.sum()
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
+    """out[li, k] = mean over the samples of lumitexel sel[li] of Delta^T M Delta for BRDF k."""
+    nk = params.shape[0]
+    for li in prange(sel.shape[0]):
+        lum = sel[li]
+        a, b = offsets[lum], offsets[lum + 1]
+        for k in range(nk):
+            e = 0.0
+            for s in range(a, b):
+                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
+                dz = u[s, 2] * v[s, 2]
+                d0 = lf.brdf_value(params[k], 0, dxy, dz) * u[s, 2] - r[s, 0]
+                d1 = lf.brdf_value(params[k], 1, dxy, dz) * u[s, 2] - r[s, 1]
+                d2 = lf.brdf_value(params[k], 2, dxy, dz) * u[s, 2] - r[s, 2]
+                e += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
+                      + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
+                      + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
+            out[li, k] = e / (b - a) if b > a else 0.0
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def _gn_kernel(params, sel, offsets, u, v, r, mat):
+    """Gauss-Newton matrix J^T M J (3P, 3P), per-lumitexel SSE gradients (n_sel, 3P), SSE, count."""
+    p = params.shape[1]
+    q = 3 * p
+    n_sel = sel.shape[0]
+    nb = min(_BLOCKS, max(n_sel, 1))
+    acc_h = np.zeros((nb, q, q))
+    acc_e = np.zeros(nb)
+    acc_n = np.zeros(nb)
+    grads = np.zeros((n_sel, q))
+    for b in prange(nb):
+        jac = np.zeros((3, p))
+        res = np.zeros(3)
+        lo = b * n_sel // nb
+        hi = (b + 1) * n_sel // nb
+        for li in range(lo, hi):
+            lum = sel[li]
+            for s in range(offsets[lum], offsets[lum + 1]):
+                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
+                dz = u[s, 2] * v[s, 2]
+                for c in range(3):
+                    res[c] = lf.radiance_jacobian_row(params, c, dxy, dz, u[s, 2], jac[c]) - r[s, c]
+                for c in range(3):
+                    w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
+                    acc_e[b] += res[c] * w
+                    for i in range(p):
+                        grads[li, c * p + i] += 2.0 * w * jac[c, i]
+                    for c2 in range(3):
+                        mc = mat[c, c2]
+                        for i in range(p):
+                            ji = jac[c, i] * mc
+                            for k in range(p):
+                                acc_h[b, c * p + i, c2 * p + k] += ji * jac[c2, k]
+                acc_n[b] += 1.0
+    h = np.zeros((q, q))
+    for b in range(nb):
+        h += acc_h[b]
+    return h, grads, acc_e.sum(), acc_n.sum()
+
+
+# --------------------------------------------------------------------------- python wrappers
+def _arrays(u, v, r):
+    u = np.ascontiguousarray(u)
+    if u.dtype not in (np.float32, np.float64):
+        u = u.astype(np.float32)
+    return u, np.ascontiguousarray(v, dtype=u.dtype), np.ascontiguousarray(r, dtype=u.dtype)
+
+
+def combo_objective(params, t, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT,
+                    want_grad=True):
+    """Weighted SSE of a per-lumitexel non-negative combination of BRDFs, with gradient.
+
+    Parameters
+    ----------
+    params : (m, 3, P) the BRDFs
+    t : (n_sel, m) weights per selected lumitexel (a single BRDF fit uses m = 1, t = 1)
+    offsets : (L+1,) int64; u, v, r : (S, 3)
+    sel : (n_sel,) int64 lumitexel indices, None = all
+
+    Returns
+    -------
+    sse : float, sum over samples of Delta^T M Delta
+    grad : (m, 3, P) float64, d sse / d params
+    count : int, number of samples
+    """
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    p = np.ascontiguousarray(params, dtype=np.float64)
+    t = np.ascontiguousarray(t, dtype=np.float64)
+    sse, grad, count = _combo_kernel(p, t, sel, offsets, u, v, r, error_matrix(intensity_weight), want_grad)
+    return float(sse), grad, int(count)
+
+
+def lumitexel_errors(params, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT,
+                     chunk: int = 1 << 20) -> np.ndarray:
+    """Seed eq. 1: mean weighted error of every selected lumitexel under each BRDF.
+
+    Parameters
+    ----------
+    params : (C, 3, P) or (3, P)
+    sel : (n_sel,) int64 or None (all lumitexels)
+
+    Returns
+    -------
+    errors : (n_sel, C) float32 (0 for lumitexels without samples)
+    """
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    p = np.ascontiguousarray(params, dtype=np.float64)
+    if p.ndim == 2:
+        p = p[None]
+    mat = error_matrix(intensity_weight)
+    out = np.empty((len(sel), p.shape[0]), dtype=np.float32)
+    for a in range(0, len(sel), chunk):  # chunks bound the float32 output only; kernel is streaming
+        _lumitexel_error_kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, out[a:a + chunk])
+    return out
+
+
+def parameter_covariance(params, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT):
+    """Gauss-Newton parameter covariance ``(J^T M J)^-1 sigma^2`` of a fitted BRDF.
+
+    ``sigma^2 = SSE / (n_residuals - n_params)``; parameters that the data do not constrain
+    (e.g. a lobe with zero base everywhere) get a pseudo-inverse (zero variance) instead of inf.
+
+    Returns
+    -------
+    cov : (3P, 3P) float64, row-major over the (3, P) layout
+    extras : dict with ``gn`` (J^T M J), ``grads`` (n_sel, 3P) per-lumitexel SSE gradients, ``sigma2``
+    """
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    p = np.ascontiguousarray(params, dtype=np.float64)
+    h, grads, sse, count = _gn_kernel(p, sel, offsets, u, v, r, error_matrix(intensity_weight))
+    dof = max(3.0 * count - p.size, 1.0)
+    sigma2 = sse / dof
+    cov = np.linalg.pinv(h, rcond=1e-12, hermitian=True) * sigma2
+    return cov, {"gn": h, "grads": grads, "sigma2": sigma2, "sse": sse, "count": count}
+
+
+# --------------------------------------------------------------------------- optimiser
+def _to_internal(params):
+    x = np.array(params, dtype=np.float64)
+    x[..., 3::3] = np.log(np.clip(x[..., 3::3], lf.N_MIN, lf.N_MAX))
+    return x
+
+
+def _from_internal(x):
+    p = np.array(x, dtype=np.float64)
+    p[..., 3::3] = np.exp(p[..., 3::3])
+    return p
+
+
+def _internal_bounds(shape):
+    k = (shape[-1] - 1) // 3
+    lb = _to_internal(np.broadcast_to(lf.lower_bounds(k), shape))
+    ub = _to_internal(np.broadcast_to(lf.upper_bounds(k), shape))
+    return lb, ub
+
+
+def make_feasible(params) -> np.ndarray:
+    """Clip to the box and shrink lobe bases until the energy bound holds; (..., 3, P) float64."""
+    p = np.array(params, dtype=np.float64)
+    k = (p.shape[-1] - 1) // 3
+    p = np.clip(p, lf.lower_bounds(k), lf.upper_bounds(k))
+    n = p[..., 3::3]
+    # largest admissible base c for exponent n: n log c = log(n + 2) + log(E_max / 2 pi)
+    c_max = np.exp((np.log(n + 2.0) + math.log(lf.LOBE_ENERGY_MAX / (2 * math.pi))) / n) * (1 - 1e-9)
+    for col in (1, 2):
+        p[..., col::3] = np.clip(p[..., col::3], -c_max, c_max)
+    return p
+
+
+def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-9, xtol_rel=1e-7):
+    """Minimise ``objective(params) -> (value, grad)`` over m BRDFs with nlopt LD_SLSQP.
+
+    Parameters
+    ----------
+    objective : callable, params (m, 3, P) float64 -> (float, (m, 3, P) gradient)
+    params0 : (m, 3, P) start (made feasible first)
+
+    Returns
+    -------
+    params : (m, 3, P) float64, the best feasible point evaluated
+    value : float, its objective
+    evaluations : int
+    """
+    p0 = make_feasible(params0)
+    shape = p0.shape
+    lb, ub = _internal_bounds(shape)
+    x0 = np.clip(_to_internal(p0), lb, ub).ravel()
+    best = {"x": x0.copy(), "f": math.inf, "n": 0}
+    scale = {"s": None}
+
+    def feasible(p):
+        g, _ = lf.energy_constraint(p.reshape((-1,) + shape[-2:]), log_n=True)
+        return bool(np.all(g <= 1e-7))
+
+    def f(x, grad):
+        p = _from_internal(x.reshape(shape))
+        val, g = objective(p)
+        if scale["s"] is None:  # O(1) objective: SLSQP's tolerances and line search like that
+            scale["s"] = 1.0 / max(val, 1e-300)
+        best["n"] += 1
+        if val < best["f"] and np.all(np.isfinite(g)) and feasible(p):
+            best["f"], best["x"] = val, x.copy()
+        if grad.size:
+            gi = np.array(g, dtype=np.float64)
+            gi[..., 3::3] *= p[..., 3::3]  # d/d log N = N d/dN
+            grad[:] = gi.ravel() * scale["s"]
+        return float(val * scale["s"])
+
+    def cons(result, x, grad):
+        p = _from_internal(x.reshape(shape)).reshape((-1,) + shape[-2:])
+        g, dg = lf.energy_constraint(p, log_n=True)
+        result[:] = g
+        if grad.size:
+            grad[:] = dg
+
+    opt = nlopt.opt(nlopt.LD_SLSQP, x0.size)
+    opt.set_lower_bounds(lb.ravel())
+    opt.set_upper_bounds(ub.ravel())
+    opt.set_min_objective(f)
+    ncons = int(np.prod(shape[:-1])) * ((shape[-1] - 1) // 3) * 2
+    if ncons:
+        opt.add_inequality_mconstraint(cons, np.full(ncons, 1e-9))
+    opt.set_ftol_rel(ftol_rel)
+    opt.set_xtol_rel(xtol_rel)
+    opt.set_maxeval(int(maxeval))
+    try:
+        opt.optimize(x0)
+    except (nlopt.RoundoffLimited, ValueError, RuntimeError):
+        pass  # SLSQP gives up at round-off; the best feasible point seen is still valid
+    if not math.isfinite(best["f"]):
+        val, _ = objective(_from_internal(x0.reshape(shape)))
+        best["f"] = val
+    return _from_internal(best["x"].reshape(shape)), float(best["f"]), best["n"]
+
+
+# --------------------------------------------------------------------------- single-BRDF fits
+@dataclass
+class BrdfFit:
+    """Result of :func:`fit_brdf`."""
+
+    params: np.ndarray
+    """(3, P) float64 fitted parameters."""
+    error: float
+    """Mean weighted error per sample (eq. 1 averaged over all samples of the fit)."""
+    samples: int
+    """Number of samples used."""
+    evaluations: int
+    """Objective evaluations spent."""
+
+
+def initial_guesses(offsets, u, v, r, sel, lobes: int = 1, max_rows: int = 200_000, seed: int = 0):
+    """Data-driven starts: rho_d from a low percentile of ``r / u_z``; lobes for several exponents.
+
+    The lobe height per exponent is matched to the 99.5th percentile of the excess over rho_d,
+    the base shrunk to satisfy the energy bound. Multi-lobe starts put the extra lobes at
+    N/5 and 5N of the first with a quarter of its height.
+
+    Returns
+    -------
+    starts : list of (3, 1 + 3 lobes) float64
+    """
+    rows = sample_rows(offsets, _sel(offsets, sel))
+    if len(rows) > max_rows:  # percentiles on a fixed random subset are enough
+        rows = np.sort(np.random.default_rng(seed).choice(rows, max_rows, replace=False))
+    if len(rows) == 0:
+        rho = np.full(3, 0.05)
+        peak = np.full(3, 0.1)
+    else:
+        q = r[rows].astype(np.float64) / np.maximum(u[rows, 2:3].astype(np.float64), 1e-3)
+        rho = np.clip(np.percentile(q, 25, axis=0), 1e-4, lf.RHO_D_MAX)
+        peak = np.maximum(np.percentile(q - rho, 99.5, axis=0), 1e-3)
+    starts = []
+    for n in EXPONENT_STARTS:
+        lobes_rows = []
+        for i in range(lobes):
+            ni = n * (1.0 if i == 0 else (0.2 if i % 2 else 5.0) ** ((i + 1) // 2))
+            hi = peak * (1.0 if i == 0 else 0.25)
+            c = np.clip(hi ** (1.0 / max(ni, 1.0)), 0.05, lf.C_MAX)
+            lobes_rows.append(np.stack([-c, c, np.full(3, np.clip(ni, lf.N_MIN, lf.N_MAX))], axis=1))
+        p = np.concatenate([rho[:, None]] + lobes_rows, axis=1)
+        starts.append(make_feasible(p))
+    return starts
+
+
+def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
+             intensity_weight: float = DEFAULT_INTENSITY_WEIGHT, maxeval: int = 200,
+             start_evals: int = 25, seed: int = 0) -> BrdfFit:
+    """Fit one Lafortune BRDF to the samples of the lumitexels ``sel`` (seed 5.2).
+
+    Parameters
+    ----------
+    offsets : (L+1,) int64; u, v, r : (S, 3) float32
+    sel : (n_sel,) int64 lumitexel indices or None (all)
+    lobes : int, K
+    init : (3, P) or list of (3, P) starts; None = :func:`initial_guesses`. With several
+        starts each is run for ``start_evals`` evaluations, then the best continues.
+    maxeval : int, evaluations of the final run
+
+    Returns
+    -------
+    BrdfFit
+    """
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    mat = error_matrix(intensity_weight)
+    ones = np.ones((len(sel), 1))
+
+    def objective(p):
+        sse, g, _ = _combo_kernel(p, ones, sel, offsets, u, v, r, mat, True)
+        return sse, g
+
+    if init is None:
+        starts = initial_guesses(offsets, u, v, r, sel, lobes, seed=seed)
+    elif isinstance(init, (list, tuple)):
+        starts = [np.asarray(s, dtype=np.float64) for s in init]
+    else:
+        starts = [np.asarray(init, dtype=np.float64)]
+    evals = 0
+    if len(starts) > 1:
+        trials = []
+        for s in starts:
+            p, val, n = minimize_brdfs(objective, s[None], maxeval=start_evals)
+            trials.append((val, p[0]))
+            evals += n
+        start = min(trials, key=lambda t: t[0])[1]
+    else:
+        start = starts[0]
+    p, val, n = minimize_brdfs(objective, start[None], maxeval=maxeval)
+    count = int(offsets[sel + 1].sum() - offsets[sel].sum()) if len(sel) else 0
+    return BrdfFit(params=p[0], error=val / max(count, 1), samples=count, evaluations=evals + n)
+
+
+def add_lobe(params, n_factor: float = 0.2, height: float = 0.25) -> np.ndarray:
+    """Append a lobe to ``params`` (3, P): same direction as lobe 1, N * n_factor, scaled height."""
+    p = np.asarray(params, dtype=np.float64)
+    cxy, cz, n = p[:, 1], p[:, 2], p[:, 3]
+    c = np.maximum(np.abs(cxy), cz)
+    peak = np.exp(n * np.log(np.maximum(c, 1e-12))) * height
+    n2 = np.clip(n * n_factor, lf.N_MIN, lf.N_MAX)
+    c2 = np.clip(np.maximum(peak, 1e-4) ** (1.0 / n2), 0.05, lf.C_MAX)
+    ratio_xy = np.where(c > 0, cxy / np.maximum(c, 1e-12), -1.0)
+    ratio_z = np.where(c > 0, cz / np.maximum(c, 1e-12), 1.0)
+    lobe = np.stack([ratio_xy * c2, ratio_z * c2, n2], axis=1)
+    return make_feasible(np.concatenate([p, lobe], axis=1))
+
+
+# --------------------------------------------------------------------------- selection (6.1)
+@njit(parallel=True, cache=True, fastmath=False)
+def _highlight_score(sel, offsets, u, v, exponent, out):
+    for li in prange(sel.shape[0]):
+        lum = sel[li]
+        best = 0.0
+        for s in range(offsets[lum], offsets[lum + 1]):
+            b = -u[s, 0] * v[s, 0] - u[s, 1] * v[s, 1] + u[s, 2] * v[s, 2]
+            if b > 0.0:
+                val = b ** exponent
+                if val > best:
+                    best = val
+        out[li] = best
+
+
+def highlight_score(offsets, u, v, sel=None, exponent: float = 20.0) -> np.ndarray:
+    """Likelihood that a lumitexel saw a highlight: max over samples of a broad mirror lobe.
+
+    ``score = max_s max(0, -ux vx - uy vy + uz vz)^exponent`` (1 at the mirror configuration).
+
+    Returns
+    -------
+    score : (n_sel,) float64 in [0, 1]
+    """
+    sel = _sel(offsets, sel)
+    u, v, _ = _arrays(u, v, v)
+    out = np.empty(len(sel))
+    _highlight_score(sel, offsets, u, v, float(exponent), out)
+    return out
+
+
+def select_lumitexels(offsets, u, v, count: int, seed: int = 0, candidates=None,
+                      baseline: float = 0.25) -> np.ndarray:
+    """Seed 6.1: a random subset of lumitexels biased towards likely highlights.
+
+    Weighted sampling without replacement with weight ``baseline + highlight_score`` (so
+    diffuse-only lumitexels still take part), done deterministically in O(n) with
+    exponential keys ``log(U) / w`` (Efraimidis-Spirakis). Lumitexels without samples are
+    never selected.
+
+    Parameters
+    ----------
+    count : int, subset size (all non-empty candidates if fewer)
+    candidates : (n,) int64 lumitexel indices to choose from, None = all
+
+    Returns
+    -------
+    sel : (<= count,) int64, sorted
+    """
+    cand = _sel(offsets, candidates)
+    cand = cand[offsets[cand + 1] > offsets[cand]]
+    if len(cand) <= count:
+        return cand
+    w = baseline + highlight_score(offsets, u, v, cand)
+    rng = np.random.default_rng(seed)
+    keys = np.log(rng.random(len(cand)).clip(1e-300)) / w
+    pick = np.argpartition(-keys, count - 1)[:count]
+    return np.sort(cand[pick])
+
+
+# --------------------------------------------------------------------------- assigned errors
+@njit(parallel=True, cache=True, fastmath=False)
+def _assigned_kernel(basis, weights, cluster, sel, offsets, u, v, r, mat, out):
+    """out[li] = sum over samples of lumitexel sel[li] of Delta^T M Delta, prediction
+    ``sum_j weights[li, j] basis[cluster[li], j] u_z``."""
+    nb = basis.shape[1]
+    for li in prange(sel.shape[0]):
+        lum = sel[li]
+        p = basis[cluster[li]]
+        e = 0.0
+        for s in range(offsets[lum], offsets[lum + 1]):
+            dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
+            dz = u[s, 2] * v[s, 2]
+            d0 = -r[s, 0]
+            d1 = -r[s, 1]
+            d2 = -r[s, 2]
+            for j in range(nb):
+                w = weights[li, j]
+                if w == 0.0:
+                    continue
+                w *= u[s, 2]
+                d0 += w * lf.brdf_value(p[j], 0, dxy, dz)
+                d1 += w * lf.brdf_value(p[j], 1, dxy, dz)
+                d2 += w * lf.brdf_value(p[j], 2, dxy, dz)
+            e += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
+                  + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
+                  + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
+        out[li] = e
+
+
+def assigned_sse(basis, weights, cluster, offsets, u, v, r, sel=None, intensity_weight: float = 1.0):
+    """Per-lumitexel SSE of a projection onto per-cluster bases.
+
+    Parameters
+    ----------
+    basis : (C, B, 3, P) per-cluster basis BRDFs (a plain clustering is B = 1)
+    weights : (n_sel, B) non-negative weights (B = 1: all ones)
+    cluster : (n_sel,) int cluster of each selected lumitexel
+    sel : (n_sel,) int64 lumitexels (None = all)
+    intensity_weight : s of eq. 1; the default 1 gives the plain RGB squared error used by the
+        RMS figures
+
+    Returns
+    -------
+    sse : (n_sel,) float64
+    """
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    out = np.empty(len(sel))
+    _assigned_kernel(np.ascontiguousarray(basis, dtype=np.float64),
+                     np.ascontiguousarray(weights, dtype=np.float32),
+                     np.ascontiguousarray(cluster, dtype=np.int32), sel, offsets, u, v, r,
+                     error_matrix(intensity_weight), out)
+    return out
+
+
+def rms_of(sse_total: float, n_samples: int) -> float:
+    """RMS over all samples and channels from a plain SSE: ``sqrt(SSE / (3 n))``."""
+    return math.sqrt(sse_total / max(3 * n_samples, 1))

@@ -1,0 +1,1 @@
+"""Triangle meshes and ray queries (Embree), shared by lumitexel assembly and the renderer."""

@@ -1,0 +1,405 @@
+"""Capture manifest v1 (``svbrdf-capture/1``) -> a typed, validated :class:`Capture`.
+
+The public input format is documented in ``docs/capture-manifest.md``. Validation reports every
+problem at once, one line each, naming the manifest file, the shot index and the key
+(``capture.json: shots[3].camera.fx: expected a number, got 'abc'``), and raises
+:class:`ManifestError`; nothing downstream runs on an invalid manifest.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "svbrdf-capture/1"
+
+#: Accepted ``units`` values and their metres per unit (USD ``metersPerUnit``).
+UNITS = {"meters": 1.0, "metres": 1.0, "m": 1.0, "centimeters": 0.01, "centimetres": 0.01,
+         "cm": 0.01, "millimeters": 0.001, "millimetres": 0.001, "mm": 0.001}
+
+#: Tolerance on ``R R^T = I`` for world_to_camera rotations.
+ORTHONORMAL_TOLERANCE = 1e-5
+
+
+class ManifestError(ValueError):
+    """An invalid manifest; ``problems`` lists every message (file, shot, key, what is wrong)."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A calibrated pinhole camera in the COLMAP/OpenCV convention (see conventions.py)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    world_to_camera: np.ndarray  # (4, 4) float64
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def K(self) -> np.ndarray:
+        """Intrinsic matrix ``(3, 3)``."""
+        from .conventions import intrinsic_matrix
+
+        return intrinsic_matrix(self.fx, self.fy, self.cx, self.cy)
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Camera centre in world coordinates ``(3,)``."""
+        from .conventions import camera_centre
+
+        return camera_centre(self.world_to_camera)
+
+    @property
+    def has_distortion(self) -> bool:
+        return any(abs(k) > 0 for k in self.distortion)
+
+
+@dataclass(frozen=True)
+class Light:
+    """A point light (``position``) or a directional light (``direction``, towards the light)."""
+
+    kind: str  # "point" or "directional"
+    intensity: np.ndarray  # (3,) float64, radiant intensity (point) or irradiance (directional)
+    position: np.ndarray | None = None  # (3,)
+    direction: np.ndarray | None = None  # (3,) unit
+
+
+@dataclass(frozen=True)
+class Bracket:
+    """One exposure of a bracketed shot."""
+
+    image: Path
+    exposure: float
+
+
+@dataclass(frozen=True)
+class Shot:
+    """One photograph (or exposure brackets) of the object under one light."""
+
+    index: int
+    camera: Camera
+    light: Light
+    image: Path | None = None  # absolute path, or None when bracketed
+    exposure: float = 1.0
+    brackets: tuple[Bracket, ...] = ()
+
+    @property
+    def images(self) -> list[Path]:
+        """Every image file of the shot (one, or one per bracket)."""
+        return [self.image] if self.image is not None else [b.image for b in self.brackets]
+
+    @property
+    def name(self) -> str:
+        """A stable, USD-safe name: ``shot_000``."""
+        return f"shot_{self.index:03d}"
+
+
+@dataclass(frozen=True)
+class Capture:
+    """A validated capture manifest. Paths are absolute."""
+
+    path: Path
+    name: str
+    units: str
+    meters_per_unit: float
+    mesh: Path
+    color_space: str
+    shots: tuple[Shot, ...]
+    saturation: float | None = None
+    light_intensity: np.ndarray | None = None
+    raw: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def folder(self) -> Path:
+        return self.path.parent
+
+
+# --------------------------------------------------------------------------- validation helpers
+class _Checker:
+    """Collects problems with a location prefix instead of stopping at the first."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.problems: list[str] = []
+
+    def fail(self, where: str, message: str) -> None:
+        self.problems.append(f"{self.path}: {where}: {message}")
+
+    def require(self, obj: dict, key: str, where: str) -> Any:
+        if not isinstance(obj, dict) or key not in obj:
+            self.fail(f"{where}{key}" if where else key, "missing required key")
+            return None
+        return obj[key]
+
+    def number(self, value: Any, where: str, positive: bool = False) -> float | None:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(where, f"expected a number, got {value!r}")
+            return None
+        if not math.isfinite(value):
+            self.fail(where, f"non-finite number {value!r}")
+            return None
+        if positive and value <= 0:
+            self.fail(where, f"must be positive, got {value!r}")
+            return None
+        return float(value)
+
+    def integer(self, value: Any, where: str) -> int | None:
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            self.fail(where, f"expected a positive integer, got {value!r}")
+            return None
+        return value
+
+    def vector(self, value: Any, where: str, length: int) -> np.ndarray | None:
+        if not isinstance(value, (list, tuple)) or len(value) != length:
+            self.fail(where, f"expected a list of {length} numbers, got {value!r}")
+            return None
+        numbers = [self.number(x, f"{where}[{i}]") for i, x in enumerate(value)]
+        if any(x is None for x in numbers):
+            return None
+        return np.array(numbers, dtype=np.float64)
+
+    def string(self, value: Any, where: str) -> str | None:
+        if not isinstance(value, str) or not value:
+            self.fail(where, f"expected a non-empty string, got {value!r}")
+            return None
+        return value
+
+    def file(self, value: Any, where: str, folder: Path, allow_outside: bool) -> Path | None:
+        name = self.string(value, where)
+        if name is None:
+            return None
+        resolved = (folder / name).resolve()
+        if not allow_outside and not resolved.is_relative_to(folder.resolve()):
+            self.fail(where, f"path {name!r} leaves the manifest's folder "
+                             "(pass --allow-outside-paths to accept it)")
+            return None
+        if not resolved.is_file():
+            self.fail(where, f"file not found: {resolved}")
+            return None
+        return resolved
+
+
+# --------------------------------------------------------------------------- parsing
+def _parse_camera(check: _Checker, obj: Any, where: str) -> Camera | None:
+    if not isinstance(obj, dict):
+        check.fail(where.rstrip("."), f"expected an object, got {obj!r}")
+        return None
+    n = len(check.problems)
+    width = check.integer(check.require(obj, "width", where), f"{where}width") if "width" in obj else check.require(obj, "width", where)
+    height = check.integer(check.require(obj, "height", where), f"{where}height") if "height" in obj else check.require(obj, "height", where)
+    values = {}
+    for key in ("fx", "fy", "cx", "cy"):
+        if key in obj:
+            values[key] = check.number(obj[key], f"{where}{key}", positive=key in ("fx", "fy"))
+        else:
+            check.require(obj, key, where)
+    distortion = (0.0,) * 5
+    if "distortion" in obj:
+        d = obj["distortion"]
+        if not isinstance(d, (list, tuple)) or not 1 <= len(d) <= 5:
+            check.fail(f"{where}distortion", f"expected 1 to 5 numbers (k1 k2 p1 p2 k3), got {d!r}")
+        else:
+            parsed = [check.number(x, f"{where}distortion[{i}]") for i, x in enumerate(d)]
+            if all(x is not None for x in parsed):
+                distortion = tuple(parsed) + (0.0,) * (5 - len(parsed))
+    matrix = None
+    if "world_to_camera" in obj:
+        matrix = _parse_matrix(check, obj["world_to_camera"], f"{where}world_to_camera")
+    else:
+        check.require(obj, "world_to_camera", where)
+    if len(check.problems) > n or matrix is None:
+        return None
+    return Camera(width, height, values["fx"], values["fy"], values["cx"], values["cy"], matrix, distortion)
+
+
+def _parse_matrix(check: _Checker, value: Any, where: str) -> np.ndarray | None:
+    if (not isinstance(value, (list, tuple)) or len(value) != 4
+            or any(not isinstance(row, (list, tuple)) or len(row) != 4 for row in value)):
+        check.fail(where, "expected a 4x4 row-major matrix (list of 4 rows of 4 numbers)")
+        return None
+    rows = [check.vector(row, f"{where}[{i}]", 4) for i, row in enumerate(value)]
+    if any(row is None for row in rows):
+        return None
+    matrix = np.stack(rows)
+    rotation = matrix[:3, :3]
+    error = np.abs(rotation @ rotation.T - np.eye(3)).max()
+    if error > ORTHONORMAL_TOLERANCE or np.linalg.det(rotation) < 0:
+        check.fail(where, f"rotation part is not orthonormal with determinant +1 (|R R^T - I| = {error:.2e})")
+        return None
+    if np.abs(matrix[3] - [0, 0, 0, 1]).max() > 1e-9:
+        check.fail(f"{where}[3]", f"last row must be [0, 0, 0, 1], got {matrix[3].tolist()}")
+        return None
+    return matrix
+
+
+def _parse_light(check: _Checker, obj: Any, where: str, default_intensity) -> Light | None:
+    if not isinstance(obj, dict):
+        check.fail(where.rstrip("."), f"expected an object, got {obj!r}")
+        return None
+    if ("position" in obj) == ("direction" in obj):
+        check.fail(where.rstrip("."), "needs exactly one of 'position' (point light) or 'direction' (directional light)")
+        return None
+    intensity = default_intensity
+    if "intensity" in obj:
+        intensity = check.vector(obj["intensity"], f"{where}intensity", 3)
+        if intensity is None:
+            return None
+    if intensity is None:
+        check.fail(f"{where}intensity", "missing: give light.intensity or the manifest's light_intensity")
+        return None
+    if np.any(intensity < 0):
+        check.fail(f"{where}intensity", f"must be non-negative, got {intensity.tolist()}")
+        return None
+    if "position" in obj:
+        position = check.vector(obj["position"], f"{where}position", 3)
+        return None if position is None else Light("point", intensity, position=position)
+    direction = check.vector(obj["direction"], f"{where}direction", 3)
+    if direction is None:
+        return None
+    length = np.linalg.norm(direction)
+    if length < 1e-12:
+        check.fail(f"{where}direction", "must not be the zero vector")
+        return None
+    return Light("directional", intensity, direction=direction / length)
+
+
+def _check_image_size(check: _Checker, path: Path, where: str, camera: Camera) -> None:
+    from .imageio import ImageError, image_info
+
+    try:
+        info = image_info(path)
+    except ImageError as error:
+        check.fail(where, str(error))
+        return
+    if (info.width, info.height) != (camera.width, camera.height):
+        check.fail(where, f"image {path.name} is {info.width}x{info.height} but the camera says "
+                          f"{camera.width}x{camera.height}")
+
+
+def _parse_shot(check: _Checker, obj: Any, index: int, folder: Path, default_intensity,
+                allow_outside: bool, check_images: bool) -> Shot | None:
+    where = f"shots[{index}]."
+    if not isinstance(obj, dict):
+        check.fail(f"shots[{index}]", f"expected an object, got {obj!r}")
+        return None
+    n = len(check.problems)
+    camera = _parse_camera(check, check.require(obj, "camera", where), f"{where}camera.") if "camera" in obj else check.require(obj, "camera", where)
+    light = _parse_light(check, obj["light"], f"{where}light.", default_intensity) if "light" in obj else check.require(obj, "light", where)
+    exposure = 1.0
+    if "exposure" in obj:
+        exposure = check.number(obj["exposure"], f"{where}exposure", positive=True)
+    image, brackets = None, []
+    if ("image" in obj) == ("brackets" in obj):
+        check.fail(f"shots[{index}]", "needs exactly one of 'image' or 'brackets'")
+    elif "image" in obj:
+        image = check.file(obj["image"], f"{where}image", folder, allow_outside)
+        if image is not None and isinstance(camera, Camera) and check_images:
+            _check_image_size(check, image, f"{where}image", camera)
+    else:
+        items = obj["brackets"]
+        if not isinstance(items, list) or not items:
+            check.fail(f"{where}brackets", "expected a non-empty list of {image, exposure}")
+        else:
+            for k, item in enumerate(items):
+                bw = f"{where}brackets[{k}]."
+                if not isinstance(item, dict):
+                    check.fail(bw.rstrip("."), f"expected an object, got {item!r}")
+                    continue
+                path = check.file(item["image"], f"{bw}image", folder, allow_outside) if "image" in item else check.require(item, "image", bw)
+                value = check.number(item["exposure"], f"{bw}exposure", positive=True) if "exposure" in item else check.require(item, "exposure", bw)
+                if isinstance(path, Path) and isinstance(camera, Camera) and check_images:
+                    _check_image_size(check, path, f"{bw}image", camera)
+                if isinstance(path, Path) and value is not None:
+                    brackets.append(Bracket(path, value))
+    if len(check.problems) > n:
+        return None
+    return Shot(index, camera, light, image, exposure, tuple(brackets))
+
+
+def parse_manifest(data: Any, path: Path, allow_outside_paths: bool = False,
+                   check_images: bool = True) -> Capture:
+    """Validate manifest ``data`` (parsed JSON) found at ``path``; see :func:`load_manifest`."""
+    from .imageio import colour_space_known
+
+    path = Path(path).resolve()
+    folder = path.parent
+    check = _Checker(path)
+    if not isinstance(data, dict):
+        raise ManifestError([f"{path}: top level must be a JSON object"])
+    fmt = check.require(data, "format", "")
+    if fmt is not None and fmt != FORMAT:
+        check.fail("format", f"expected {FORMAT!r}, got {fmt!r}")
+    name = check.string(data["name"], "name") if "name" in data else check.require(data, "name", "")
+    if isinstance(name, str) and not (name[0].isalpha() or name[0] == "_") or (isinstance(name, str) and not all(c.isalnum() or c == "_" for c in name)):
+        check.fail("name", f"{name!r} is not a valid USD prim name (letters, digits, '_'; not starting with a digit)")
+    units = data.get("units", "meters")
+    if units not in UNITS:
+        check.fail("units", f"unknown unit {units!r}; one of {sorted(set(UNITS))}")
+    mesh = check.file(data["mesh"], "mesh", folder, allow_outside_paths) if "mesh" in data else check.require(data, "mesh", "")
+    colour = check.string(data["color_space"], "color_space") if "color_space" in data else check.require(data, "color_space", "")
+    if isinstance(colour, str) and colour != "unknown" and not colour_space_known(colour):
+        check.fail("color_space", f"unknown OCIO colour space {colour!r}")
+    default_intensity = None
+    if "light_intensity" in data:
+        default_intensity = check.vector(data["light_intensity"], "light_intensity", 3)
+    saturation = None
+    if "saturation" in data:
+        saturation = check.number(data["saturation"], "saturation", positive=True)
+    shots_data = check.require(data, "shots", "")
+    shots = []
+    if shots_data is not None:
+        if not isinstance(shots_data, list) or not shots_data:
+            check.fail("shots", "expected a non-empty list of shots")
+        else:
+            for index, item in enumerate(shots_data):
+                shot = _parse_shot(check, item, index, folder, default_intensity, allow_outside_paths, check_images)
+                if shot is not None:
+                    shots.append(shot)
+    if isinstance(mesh, Path):
+        from .geometry.mesh import MeshError, load_mesh
+
+        try:
+            load_mesh(mesh)
+        except MeshError as error:
+            check.fail("mesh", str(error))
+    if check.problems:
+        raise ManifestError(check.problems)
+    return Capture(path, name, units, UNITS[units], mesh, colour, tuple(shots), saturation,
+                   default_intensity, data)
+
+
+def load_manifest(path: str | Path, allow_outside_paths: bool = False, check_images: bool = True) -> Capture:
+    """Read and validate a capture manifest.
+
+    Parameters
+    ----------
+    path : the manifest JSON file.
+    allow_outside_paths : accept image/mesh paths that leave the manifest's folder.
+    check_images : open every image header to check it exists, is readable and matches its camera.
+
+    Raises
+    ------
+    ManifestError
+        with one message per problem, each naming the file, the shot index and the key.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise ManifestError([f"{path}: cannot read manifest: {error.strerror}"]) from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ManifestError([f"{path}: not valid JSON: {error.msg} (line {error.lineno}, column {error.colno})"]) from None
+    return parse_manifest(data, path, allow_outside_paths, check_images)

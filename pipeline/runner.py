@@ -306,6 +306,7 @@ def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False,
     meters_per_unit, up_axis = metrics or stage_metrics(folder)
     upstream = upstream_stages(folder, name)
     records = [folder.layer_record(s) or {} for s in upstream]
+    _remove_stale_staging(folder, module)
     stage, new_layer = _input_stage(folder, upstream, meters_per_unit, up_axis)
     ctx = StageContext(folder, name, stage, new_layer, output_dirs(module))
     try:
@@ -330,6 +331,15 @@ def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False,
     finally:
         for staging in ctx._staging.values():
             shutil.rmtree(staging, ignore_errors=True)
+
+
+def _remove_stale_staging(folder: ObjectFolder, module) -> None:
+    """Staging folders left by a killed run of this stage: never trusted, removed before a new run."""
+    for relative in output_dirs(module):
+        for stale in folder.path.glob(f".staging-{relative.replace('/', '-')}-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+    for stale in folder.path.glob(f".{module.NAME}.*.tmp.usda"):
+        stale.unlink(missing_ok=True)
 
 
 def _plain_figures(figures: dict) -> dict:

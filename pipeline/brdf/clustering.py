@@ -1,0 +1,239 @@
+"""Splitting-and-reclustering of lumitexels into BRDF clusters (seed sections 6.2 - 6.4).
+
+Runs on a selected subset of lumitexels (seed 6.1; see :func:`fitting.select_lumitexels`).
+
+1. Fit one BRDF to all selected lumitexels (the average BRDF, 1-RMS).
+2. Repeat: take the cluster with the largest total error (eq. 3, ``sum_L E_f(L)``); split it
+   along the eigenvector of the largest eigenvalue of its parameter covariance (eq. 4,
+   ``f_{1,2} = f +- tau sqrt(lambda_max) e_max``); distribute its lumitexels to the two new
+   BRDFs by E (eq. 1); refit both; redistribute; until the membership stops changing (at most
+   ``max_local_iterations``). Then global reclustering (eq. 5): every lumitexel moves to the
+   BRDF with the smallest E, refit, until the changed fraction < ``epsilon`` or
+   ``max_global_iterations``.
+
+Covariance used for the split
+    The Gauss-Newton covariance ``(J^T M J)^-1 sigma^2`` measures only noise, and with a
+    scalar sigma its eigenvectors do not see *which way the lumitexels disagree*. The split
+    therefore uses the sandwich (robust, Huber-White) form of the same Gauss-Newton
+    covariance, ``H^-1 (sum_L g_L g_L^T) H^-1`` with g_L the gradient of lumitexel L's error -
+    it reduces to the Gauss-Newton one when the model fits and all lumitexels agree - scaled
+    by the number of lumitexels so that its square root is the spread of single-lumitexel
+    Gauss-Newton steps. It is computed in the optimiser's coordinates (log N for exponents),
+    so one eigenvector mixes lobe width and height on comparable scales.
+
+Number of clusters
+    With ``materials`` = |M| given, stop at ``2 |M| - 1`` clusters (the seed's rule: more
+    clusters than materials absorb the smooth variation within a material). Automatic (None):
+    a split "separates a material" when it lowers the subset's total error by at least
+    ``split_margin`` (default 2 %) of the total error of the single average BRDF. The first
+    split that does not fixes |M| to the current cluster count, after which splitting goes on
+    to the same ``2 |M| - 1`` (capped at ``max_clusters``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import fitting as ft
+from . import lafortune as lf
+
+
+@dataclass
+class Clustering:
+    """Result of :func:`cluster_lumitexels` (all on the selected subset)."""
+
+    params: np.ndarray
+    """(C, 3, P) float64 cluster BRDFs."""
+    assign: np.ndarray
+    """(n_sel,) int32 cluster of each selected lumitexel."""
+    sel: np.ndarray
+    """(n_sel,) int64 the selected lumitexels."""
+    single: np.ndarray
+    """(3, P) float64 the average BRDF (one BRDF fitted to the whole subset)."""
+    history: list = field(default_factory=list)
+    """[(clusters, rms on the subset)] after each accepted split (starts with (1, rms_single))."""
+
+
+def split_brdf(params, offsets, u, v, r, members, tau: float = 1.0,
+               intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT):
+    """Eq. 4: two BRDFs ``f +- tau sqrt(lambda_max) e_max`` from the split covariance.
+
+    Parameters
+    ----------
+    params : (3, P) the cluster's BRDF
+    members : (n,) int64 its lumitexels
+
+    Returns
+    -------
+    p1, p2 : (3, P) float64, feasible
+    """
+    _, ex = ft.parameter_covariance(params, offsets, u, v, r, members, intensity_weight)
+    p = np.asarray(params, dtype=np.float64)
+    d = np.ones_like(p)
+    d[:, 3::3] = p[:, 3::3]  # chain rule to log N coordinates: dp/dx = N
+    d = d.ravel()
+    h = 2.0 * ex["gn"] * np.outer(d, d)  # Hessian of the SSE, internal coordinates
+    g = ex["grads"] * d[None, :]
+    h_inv = np.linalg.pinv(h, rcond=1e-10, hermitian=True)
+    spread = len(members) * h_inv @ (g.T @ g) @ h_inv
+    lam, vec = np.linalg.eigh(spread)
+    step = tau * np.sqrt(max(lam[-1], 0.0)) * vec[:, -1]
+    x = ft._to_internal(p).ravel()
+    lb, ub = (b.ravel() for b in ft._internal_bounds(p.shape))
+    out = []
+    for sign in (1.0, -1.0):
+        xi = np.clip(x + sign * step, lb, ub).reshape(p.shape)
+        out.append(ft.make_feasible(ft._from_internal(xi)))
+    return out[0], out[1]
+
+
+class _State:
+    """Clustering of the subset: parameters, assignment and per-lumitexel errors."""
+
+    def __init__(self, data, sel, lobes, cfg):
+        self.data, self.sel, self.lobes, self.cfg = data, sel, lobes, cfg
+        self.counts = (data[0][sel + 1] - data[0][sel]).astype(np.float64)
+
+    def errors(self, params):
+        offsets, u, v, r = self.data
+        return ft.lumitexel_errors(params, offsets, u, v, r, self.sel, self.cfg["intensity_weight"])
+
+    def fit(self, members_local, init, maxeval=None):
+        offsets, u, v, r = self.data
+        res = ft.fit_brdf(offsets, u, v, r, self.sel[members_local], self.lobes, init=init,
+                          intensity_weight=self.cfg["intensity_weight"],
+                          maxeval=maxeval or self.cfg["refit_evals"])
+        return res.params
+
+    def total_error(self, err, assign):
+        """Eq. 3 summed over clusters: sum_L E_f(L) of the assigned BRDF."""
+        return float(err[np.arange(len(assign)), assign].sum())
+
+    def rms(self, params, assign):
+        offsets, u, v, r = self.data
+        sse = ft.assigned_sse(params[:, None], np.ones((len(assign), 1), np.float32), assign,
+                              offsets, u, v, r, self.sel, 1.0)
+        return ft.rms_of(sse.sum(), int(self.counts.sum()))
+
+
+def _distribute(e1, e2):
+    """Members to child 0/1 by smaller E; a degenerate (< 2 %) side falls back to a median split."""
+    side = (e2 < e1).astype(np.int32)
+    n = len(side)
+    if n >= 2 and min(side.sum(), n - side.sum()) < max(1, int(0.02 * n)):
+        diff = e1 - e2
+        side = (diff > np.median(diff)).astype(np.int32)
+        if side.sum() in (0, n):  # all differences equal: split by order (still deterministic)
+            side = (np.arange(n) >= n // 2).astype(np.int32)
+    return side
+
+
+def _global_recluster(state, params, assign):
+    """Eq. 5 reclustering with refits until < epsilon of the lumitexels change."""
+    cfg = state.cfg
+    for _ in range(cfg["max_global_iterations"]):
+        err = state.errors(params)
+        new = np.argmin(err, axis=1).astype(np.int32)
+        changed = np.flatnonzero(new != assign)
+        frac = len(changed) / max(len(assign), 1)
+        touched = np.union1d(assign[changed], new[changed])
+        assign = new
+        # drop clusters that lost every member
+        used = np.unique(assign)
+        if len(used) < params.shape[0]:
+            remap = np.full(params.shape[0], -1, np.int32)
+            remap[used] = np.arange(len(used), dtype=np.int32)
+            params, assign = params[used], remap[assign]
+            touched = remap[touched]
+            touched = touched[touched >= 0]
+        for k in touched:
+            params[k] = state.fit(np.flatnonzero(assign == k), params[k])
+        if frac < cfg["epsilon"]:
+            break
+    err = state.errors(params)
+    return params, assign, err
+
+
+def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, tau: float = 1.0,
+                       epsilon: float = 0.01, max_global_iterations: int = 10,
+                       max_local_iterations: int = 8, split_margin: float = 0.02,
+                       max_clusters: int = 32, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT,
+                       refit_evals: int = 60, single_evals: int = 200, progress=None) -> Clustering:
+    """Cluster the lumitexels ``sel`` by splitting and reclustering (seed 6.2 - 6.4).
+
+    Parameters
+    ----------
+    offsets : (L+1,) int64; u, v, r : (S, 3) float32
+    sel : (n_sel,) int64 selected (non-empty) lumitexels
+    materials : int |M| (stop at 2|M| - 1 clusters) or None (automatic, see module docstring)
+    lobes : int, lobes per BRDF during clustering
+    tau : float, eq. 4 split scale (in units of the per-lumitexel spread)
+    epsilon : float, stop global reclustering below this changed fraction
+    progress : optional callable(fraction in [0, 1])
+
+    Returns
+    -------
+    Clustering
+    """
+    sel = np.ascontiguousarray(sel, dtype=np.int64)
+    cfg = dict(intensity_weight=intensity_weight, refit_evals=refit_evals, epsilon=epsilon,
+               max_global_iterations=max_global_iterations)
+    state = _State((offsets, u, v, r), sel, lobes, cfg)
+    single = ft.fit_brdf(offsets, u, v, r, sel, lobes, intensity_weight=intensity_weight,
+                         maxeval=single_evals).params
+    params = single[None].copy()
+    assign = np.zeros(len(sel), np.int32)
+    err = state.errors(params)
+    history = [(1, state.rms(params, assign))]
+    reference = state.total_error(err, assign)  # automatic |M|: margins relative to 1 BRDF
+    target = None if materials is None else max(2 * int(materials) - 1, 1)
+    limit = target if target is not None else max_clusters
+    unsplittable: set = set()
+    while params.shape[0] < limit:
+        totals = np.bincount(assign, weights=err[np.arange(len(assign)), assign],
+                             minlength=params.shape[0])
+        order = [k for k in np.argsort(-totals, kind="stable") if int(k) not in unsplittable
+                 and np.count_nonzero(assign == k) >= 4]
+        if not order:
+            break
+        k = int(order[0])
+        before = state.total_error(err, assign)
+        members = np.flatnonzero(assign == k)
+        p1, p2 = split_brdf(params[k], offsets, u, v, r, sel[members], tau, intensity_weight)
+        children = np.stack([p1, p2])
+        side = None
+        for _ in range(max_local_iterations):  # local recluster-fit of the two children
+            e = state.errors(children)  # over the whole subset; only members are used
+            new_side = _distribute(e[members, 0], e[members, 1])
+            if side is not None and np.array_equal(new_side, side):
+                break
+            side = new_side
+            if side.sum() in (0, len(side)):
+                break
+            for c in (0, 1):
+                children[c] = state.fit(members[side == c], children[c])
+        if side is None or side.sum() in (0, len(side)):
+            unsplittable.add(k)
+            continue
+        trial_params = np.concatenate([params, children[1:2]], axis=0)
+        trial_params[k] = children[0]
+        trial_assign = assign.copy()
+        trial_assign[members[side == 1]] = params.shape[0]
+        trial_params, trial_assign, trial_err = _global_recluster(state, trial_params, trial_assign)
+        after = state.total_error(trial_err, trial_assign)
+        if trial_params.shape[0] <= params.shape[0]:  # the split collapsed in reclustering
+            unsplittable.add(k)
+            continue
+        if target is None and (before - after) < split_margin * reference:
+            # automatic |M|: this split separates no further material; |M| = current count,
+            # then the seed's rule continues to 2|M| - 1 clusters (this split is the next one)
+            target = limit = min(2 * params.shape[0] - 1, max_clusters)
+            if params.shape[0] >= limit:
+                break
+        params, assign, err = trial_params, trial_assign, trial_err
+        unsplittable.clear()  # memberships changed: every cluster may be splittable again
+        history.append((params.shape[0], state.rms(params, assign)))
+        if progress is not None:
+            progress(min(params.shape[0] / limit, 1.0))
+    return Clustering(params=params, assign=assign, sel=sel, single=single, history=history)

@@ -1,0 +1,288 @@
+"""Top-level material fit: lumitexels -> clusters -> per-lumitexel projections (the fit stage's API).
+
+Steps (``MaterialFit.timings`` keys)
+    select   seed 6.1: ``subset_size`` lumitexels, biased to likely highlights
+    cluster  seed 6.2-6.4 on the subset (:mod:`clustering`), including the average BRDF
+    assign   eq. 5 over ALL lumitexels (argmin of eq. 1); lumitexels without samples take the
+             cluster of a 4-neighbour texel that has samples, else cluster 0
+    refit    seed 6.1 "refit on more": every cluster refitted on up to ``refit_size`` of its
+             lumitexels (highlight-biased again), the extra lobe tried when ``lobes="auto"``,
+             then one more eq. 5 assignment of all lumitexels
+    project  seed 7: per-cluster bases, NNLS weights for every lumitexel
+    pfa      seed 7.1: bases refined on up to ``pfa_subset`` lumitexels per cluster, everything
+             re-projected; a cluster keeps its refined basis only if the error over all of its
+             lumitexels went down (so F-RMS <= P-RMS by construction)
+    rms      the four RMS figures over all samples
+
+Lumitexels without samples: cluster as above, weight 1 on the cluster's own BRDF (basis slot 0).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import clustering as cl
+from . import fitting as ft
+from . import lafortune as lf
+from . import projection as pj
+
+
+@dataclass(frozen=True)
+class MaterialFitConfig:
+    """Configuration of :func:`fit_materials`."""
+
+    materials: int | None = None
+    """|M|, number of materials; clustering stops at 2|M| - 1 clusters. None: automatic
+    (see :mod:`clustering`: a split must lower the error by ``split_margin``)."""
+    lobes: int | str = 1
+    """Lafortune lobes per BRDF, or "auto": a cluster gets a second lobe when that lowers its
+    error by more than ``lobe_margin`` (relative)."""
+    tau: float = 1.0
+    """Eq. 4 split scale, in units of the per-lumitexel parameter spread."""
+    epsilon: float = 0.01
+    """Global reclustering stops when fewer than this fraction of lumitexels change cluster."""
+    max_global_iterations: int = 10
+    """Upper bound on global reclustering iterations per split."""
+    subset_size: int = 4000
+    """Seed 6.1: lumitexels used for clustering."""
+    refit_size: int = 20000
+    """Seed 6.1: lumitexels per cluster for the final refit."""
+    basis_size: int = 6
+    """m: at most this many basis BRDFs per cluster (own, 2 variants, neighbours, similar)."""
+    pfa_iterations: int = 30
+    """Objective evaluations of the PFA refinement per cluster (0 disables PFA)."""
+    pfa_subset: int = 2000
+    """Lumitexels per cluster used by the PFA refinement."""
+    seed: int = 0
+    """Seed of every random choice (same input and seed -> same output)."""
+    intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT
+    """s of eq. 1 (intensity vs colour error), see :mod:`fitting`."""
+    split_margin: float = 0.02
+    """Automatic |M|: minimum error decrease of a split, relative to the single-BRDF error."""
+    lobe_margin: float = 0.05
+    """lobes="auto": minimum relative error decrease for a second lobe."""
+    max_clusters: int = 32
+    """Cap on the number of clusters in automatic mode."""
+    variant_delta: float = 0.2
+    """Relative rho_d / N change of the two variant BRDFs in each basis."""
+    refit_evals: int = 60
+    """Objective evaluations of warm-started refits during clustering."""
+    final_evals: int = 150
+    """Objective evaluations of the final per-cluster refit."""
+
+
+@dataclass
+class MaterialFit:
+    """Result of :func:`fit_materials`."""
+
+    cluster: np.ndarray
+    """(L,) int32 cluster per lumitexel."""
+    basis_params: np.ndarray
+    """(C, B, 3, P) float32 per-cluster basis BRDFs; unused slots zero (and zero weight)."""
+    weights: np.ndarray
+    """(L, B) float32 non-negative weights into the basis of the lumitexel's cluster."""
+    basis_count: np.ndarray
+    """(C,) int32 valid basis BRDFs per cluster."""
+    cluster_params: np.ndarray
+    """(C, 3, P) float32 cluster BRDFs (basis slot 0 before PFA)."""
+    lobe_count: int
+    """K, lobes of every BRDF (clusters with fewer lobes carry zero lobes)."""
+    rms_single: float
+    """1-RMS: one average BRDF for all lumitexels."""
+    rms_clusters: float
+    """C-RMS: every lumitexel with its cluster BRDF."""
+    rms_projected: float
+    """P-RMS: projection onto the cluster bases."""
+    rms_pfa: float
+    """F-RMS: projection onto the PFA-refined bases."""
+    rms_by_cluster_count: list = field(default_factory=list)
+    """[(clusters, rms)] along the splitting (on the clustering subset)."""
+    timings: dict = field(default_factory=dict)
+    """Seconds per step."""
+    single_params: np.ndarray | None = None
+    """(3, P) float32 the average BRDF."""
+
+    def to_dict(self) -> dict:
+        """JSON-friendly summary (figures, timings, cluster BRDFs; no per-lumitexel arrays)."""
+        d = {k: v for k, v in asdict(self).items()
+             if k not in ("cluster", "weights", "basis_params", "single_params")}
+        d["cluster_params"] = np.asarray(self.cluster_params).tolist()
+        d["basis_count"] = np.asarray(self.basis_count).tolist()
+        d["cluster_sizes"] = np.bincount(self.cluster, minlength=len(self.cluster_params)).tolist()
+        d["rms_by_cluster_count"] = [[int(c), float(r)] for c, r in self.rms_by_cluster_count]
+        d["lumitexels"] = int(len(self.cluster))
+        return d
+
+
+def _fill_empty(cluster, counts, texel):
+    """Lumitexels without samples take the cluster of a 4-neighbour texel with samples, else 0."""
+    empty = np.flatnonzero(counts == 0)
+    if len(empty) == 0:
+        return cluster
+    texel = np.asarray(texel, dtype=np.int64)
+    width = int(texel[:, 0].max()) + 3
+    key = (texel[:, 1] + 1) * width + texel[:, 0] + 1  # +1 margin: no wrap-around at the edges
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    out = cluster.copy()
+    out[empty] = 0
+    found = np.zeros(len(empty), bool)
+    for dk in (-1, 1, -width, width):
+        want = key[empty] + dk
+        pos = np.minimum(np.searchsorted(skey, want), len(skey) - 1)
+        nb = order[pos]
+        ok = (~found) & (skey[pos] == want) & (counts[nb] > 0)
+        out[empty[ok]] = cluster[nb[ok]]
+        found |= ok
+    return out
+
+
+def _assign_all(params, offsets, u, v, r, counts, texel, cfg):
+    err = ft.lumitexel_errors(params, offsets, u, v, r, None, cfg.intensity_weight)
+    cluster = np.argmin(err, axis=1).astype(np.int32)
+    return _fill_empty(cluster, counts, texel)
+
+
+def _pad_lobes(params, k):
+    """Append zero lobes (Cxy = Cz = 0, N = 1: base 0, contributes 0) up to k lobes."""
+    p = np.asarray(params, dtype=np.float64)
+    have = lf.lobe_count(p)
+    if have >= k:
+        return p
+    zero = np.tile(np.array([0.0, 0.0, 1.0]), (k - have))
+    return np.concatenate([p, np.broadcast_to(zero, p.shape[:-1] + zero.shape)], axis=-1)
+
+
+def _rms(basis, weights, cluster, offsets, u, v, r, n_samples):
+    sse = ft.assigned_sse(basis, weights, cluster, offsets, u, v, r, None, 1.0)
+    return ft.rms_of(sse.sum(), n_samples), sse
+
+
+def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialFitConfig(),
+                  progress=None) -> MaterialFit:
+    """Fit spatially varying materials to lumitexels (seed sections 5 - 7).
+
+    Parameters
+    ----------
+    offsets : (L+1,) int64, samples of lumitexel i are rows offsets[i]:offsets[i+1]
+    u, v : (S, 3) float32 local light / view directions; r : (S, 3) float32 f_r u_z
+    texel : (L, 2) int32 (column, row) of each lumitexel
+    config : MaterialFitConfig
+    progress : optional callable(step_name: str, fraction: float)
+
+    Returns
+    -------
+    MaterialFit
+    """
+    cfg = config
+    report = progress or (lambda step, frac: None)
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    u, v, r = ft._arrays(u, v, r)
+    n_lum = len(offsets) - 1
+    counts = np.diff(offsets)
+    n_samples = int(offsets[-1])
+    timings = {}
+    auto_lobes = cfg.lobes == "auto"
+    k_cluster = 1 if auto_lobes else int(cfg.lobes)
+
+    t = time.perf_counter()
+    report("select", 0.0)
+    sel = ft.select_lumitexels(offsets, u, v, cfg.subset_size, seed=cfg.seed)
+    timings["select"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    report("cluster", 0.0)
+    if len(sel) == 0:  # nothing measured at all: one neutral BRDF
+        single = ft.initial_guesses(offsets, u, v, r, sel, k_cluster)[0]
+        clus = cl.Clustering(params=single[None], assign=np.zeros(0, np.int32), sel=sel,
+                             single=single, history=[])
+    else:
+        clus = cl.cluster_lumitexels(
+            offsets, u, v, r, sel, cfg.materials, k_cluster, cfg.tau, cfg.epsilon,
+            cfg.max_global_iterations, split_margin=cfg.split_margin, max_clusters=cfg.max_clusters,
+            intensity_weight=cfg.intensity_weight, refit_evals=cfg.refit_evals,
+            progress=lambda f: report("cluster", f))
+    timings["cluster"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    report("assign", 0.0)
+    params = clus.params.copy()
+    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg)
+    timings["assign"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    refined = []
+    for k in range(params.shape[0]):  # per cluster (a handful): refit on more lumitexels
+        report("refit", k / params.shape[0])
+        members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 1 + k,
+                                       candidates=np.flatnonzero(cluster == k))
+        if len(members) == 0:
+            refined.append(params[k])
+            continue
+        fit1 = ft.fit_brdf(offsets, u, v, r, members, k_cluster, init=params[k],
+                           intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals)
+        best = fit1.params
+        if auto_lobes:
+            starts = [ft.add_lobe(fit1.params, nf) for nf in (0.2, 5.0)]
+            fit2 = ft.fit_brdf(offsets, u, v, r, members, 2, init=starts,
+                               intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals)
+            if fit2.error < (1.0 - cfg.lobe_margin) * fit1.error:
+                best = fit2.params
+        refined.append(best)
+    lobes = max(lf.lobe_count(p) for p in refined)
+    params = np.stack([_pad_lobes(p, lobes) for p in refined])
+    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg)
+    timings["refit"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    report("project", 0.0)
+    basis, nbasis = pj.build_bases(params, cluster, texel, cfg.basis_size, cfg.variant_delta)
+    weights = pj.project(basis, nbasis, cluster, offsets, u, v, r, None, cfg.intensity_weight)
+    timings["project"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    rms_proj, sse_proj = _rms(basis, weights, cluster, offsets, u, v, r, n_samples)
+    timings["rms"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    rms_pfa = rms_proj
+    if cfg.pfa_iterations > 0:
+        new_basis = basis.copy()
+        for k in range(params.shape[0]):
+            report("pfa", k / params.shape[0])
+            members = ft.select_lumitexels(offsets, u, v, cfg.pfa_subset, seed=cfg.seed + 101 + k,
+                                           candidates=np.flatnonzero(cluster == k))
+            if len(members) == 0:
+                continue
+            m = int(nbasis[k])
+            new_basis[k, :m], _ = pj.refine_basis(basis[k, :m], offsets, u, v, r, members,
+                                                  cfg.pfa_iterations, cfg.intensity_weight)
+        new_weights = pj.project(new_basis, nbasis, cluster, offsets, u, v, r, None,
+                                 cfg.intensity_weight)
+        sse_new = ft.assigned_sse(new_basis, new_weights, cluster, offsets, u, v, r, None, 1.0)
+        n_c = params.shape[0]
+        better = (np.bincount(cluster, sse_new, minlength=n_c)
+                  < np.bincount(cluster, sse_proj, minlength=n_c))
+        take = better[cluster]
+        basis[better] = new_basis[better]
+        weights[take] = new_weights[take]
+        rms_pfa = ft.rms_of(np.where(take, sse_new, sse_proj).sum(), n_samples)
+    timings["pfa"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    single = _pad_lobes(clus.single, lobes)
+    ones = np.ones((n_lum, 1), np.float32)
+    rms_single, _ = _rms(single[None, None], ones, np.zeros(n_lum, np.int32), offsets, u, v, r, n_samples)
+    rms_clusters, _ = _rms(params[:, None], ones, cluster, offsets, u, v, r, n_samples)
+    timings["rms"] += time.perf_counter() - t
+    timings["total"] = sum(timings.values())
+    report("done", 1.0)
+    return MaterialFit(
+        cluster=cluster, basis_params=basis.astype(np.float32), weights=weights,
+        basis_count=nbasis.astype(np.int32), cluster_params=params.astype(np.float32),
+        lobe_count=int(lobes), rms_single=rms_single, rms_clusters=rms_clusters,
+        rms_projected=rms_proj, rms_pfa=rms_pfa,
+        rms_by_cluster_count=[(int(c), float(x)) for c, x in clus.history],
+        timings=timings, single_params=single.astype(np.float32))

@@ -1,0 +1,317 @@
+"""Projection of lumitexels onto per-cluster basis BRDFs and PFA refinement (seed 7, 7.1).
+
+Basis of a cluster (:func:`build_bases`), in this order, duplicates removed, at most
+``basis_size`` BRDFs: the cluster's own BRDF; two variants of it with rho_d and N both scaled
+by ``1 + delta`` and by ``1 - delta`` (they let a lumitexel be a bit brighter / glossier or
+duller than its cluster); BRDFs of spatially neighbouring clusters (texels 4-adjacent in the
+atlas, most shared edges first); then BRDFs of similar clusters (smallest parameter distance,
+measured in the optimiser's normalised coordinates, log N for exponents).
+
+Projection (eq. 7): per lumitexel non-negative weights t, one per basis BRDF and the same for
+all channels, minimising ``sum_samples (sum_j t_j f_j u_z - r)^T M (...)`` with M the eq. 1
+error matrix of :mod:`fitting`. Solved for all lumitexels at once in one numba kernel that
+accumulates the m x m normal equations per lumitexel and runs Lawson-Hanson NNLS on them.
+A lumitexel without samples gets weight 1 on its cluster's own BRDF (index 0), i.e. it is
+rendered with the cluster BRDF.
+
+PFA (eq. 8, :func:`refine_basis`): the m basis BRDFs of a cluster are optimised with nlopt
+(SLSQP, same bounds as every fit), the lumitexels being re-projected inside every objective
+evaluation; the gradient treats the NNLS weights as fixed (exact at the NNLS optimum by the
+envelope theorem, because the weights minimise the same objective).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from . import fitting as ft
+from . import lafortune as lf
+
+_PROJECT_BLOCKS = 512
+
+
+# --------------------------------------------------------------------------- NNLS
+@njit(cache=True, fastmath=False)
+def _solve_passive(ata, atb, passive, m, z, a, b):
+    """z = solution of ata[P, P] z_P = atb[P] (z = 0 off P), Gaussian elimination with pivoting."""
+    idx = np.empty(m, np.int64)
+    k = 0
+    for j in range(m):
+        z[j] = 0.0
+        if passive[j]:
+            idx[k] = j
+            k += 1
+    for i in range(k):
+        b[i] = atb[idx[i]]
+        for j in range(k):
+            a[i, j] = ata[idx[i], idx[j]]
+        a[i, i] += 1e-13 * ata[idx[i], idx[i]] + 1e-300  # ridge against exactly singular sets
+    for col in range(k):
+        piv = col
+        for i in range(col + 1, k):
+            if abs(a[i, col]) > abs(a[piv, col]):
+                piv = i
+        if piv != col:
+            for j in range(k):
+                a[col, j], a[piv, j] = a[piv, j], a[col, j]
+            b[col], b[piv] = b[piv], b[col]
+        d = a[col, col]
+        if d == 0.0:
+            continue
+        for i in range(col + 1, k):
+            f = a[i, col] / d
+            if f != 0.0:
+                for j in range(col, k):
+                    a[i, j] -= f * a[col, j]
+                b[i] -= f * b[col]
+    for i in range(k - 1, -1, -1):
+        s = b[i]
+        for j in range(i + 1, k):
+            s -= a[i, j] * b[j]
+        b[i] = s / a[i, i] if a[i, i] != 0.0 else 0.0
+    for i in range(k):
+        z[idx[i]] = b[i]
+
+
+@njit(cache=True, fastmath=False)
+def nnls_normal(ata, atb, m, x, passive, z, w, a, b):
+    """Lawson-Hanson NNLS on normal equations: min |A x - y|, x >= 0, from ata = A^T A, atb = A^T y.
+
+    Works on the leading m x m block; x (out), passive, z, w, a, b are caller buffers (>= m).
+    """
+    scale = 0.0
+    for j in range(m):
+        x[j] = 0.0
+        passive[j] = False
+        scale = max(scale, abs(atb[j]))
+    tol = 1e-12 * scale
+    for _ in range(3 * m):
+        for j in range(m):
+            s = atb[j]
+            for i in range(m):
+                s -= ata[j, i] * x[i]
+            w[j] = s
+        best, jbest = tol, -1
+        for j in range(m):
+            if not passive[j] and w[j] > best:
+                best, jbest = w[j], j
+        if jbest < 0:
+            break
+        passive[jbest] = True
+        for _inner in range(3 * m):
+            _solve_passive(ata, atb, passive, m, z, a, b)
+            ok = True
+            for j in range(m):
+                if passive[j] and z[j] <= 0.0:
+                    ok = False
+            if ok:
+                for j in range(m):
+                    x[j] = z[j]
+                break
+            alpha = 1.0
+            for j in range(m):
+                if passive[j] and z[j] <= 0.0:
+                    al = x[j] / (x[j] - z[j])
+                    if al < alpha:
+                        alpha = al
+            for j in range(m):
+                x[j] += alpha * (z[j] - x[j])
+                if passive[j] and x[j] <= 1e-15 * (1.0 + abs(z[j])):
+                    passive[j] = False
+                    x[j] = 0.0
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def _nnls_batch_kernel(ata, atb, out):
+    n, m = atb.shape
+    for i in prange(n):
+        passive = np.zeros(m, np.bool_)
+        z, w, b = np.zeros(m), np.zeros(m), np.zeros(m)
+        a = np.zeros((m, m))
+        nnls_normal(ata[i], atb[i], m, out[i], passive, z, w, a, b)
+
+
+def nnls_batch(a, b) -> np.ndarray:
+    """Batched non-negative least squares ``min |A_i x_i - b_i|, x_i >= 0``.
+
+    Parameters
+    ----------
+    a : (n, rows, m) float
+    b : (n, rows) float
+
+    Returns
+    -------
+    x : (n, m) float64
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    ata = np.ascontiguousarray(np.einsum("nri,nrj->nij", a, a))
+    atb = np.ascontiguousarray(np.einsum("nri,nr->ni", a, b))
+    out = np.zeros(atb.shape)
+    _nnls_batch_kernel(ata, atb, out)
+    return out
+
+
+# --------------------------------------------------------------------------- projection
+@njit(parallel=True, cache=True, fastmath=False)
+def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, out):
+    bmax = basis.shape[1]
+    n_sel = sel.shape[0]
+    nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
+    for blk in prange(nb):
+        ata = np.zeros((bmax, bmax))
+        atb = np.zeros(bmax)
+        vals = np.zeros((bmax, 3))
+        mv = np.zeros((bmax, 3))
+        x, z, w, b = np.zeros(bmax), np.zeros(bmax), np.zeros(bmax), np.zeros(bmax)
+        a = np.zeros((bmax, bmax))
+        passive = np.zeros(bmax, np.bool_)
+        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
+            lum = sel[li]
+            k = cluster[li]
+            m = nbasis[k]
+            for j in range(bmax):
+                out[li, j] = 0.0
+            if offsets[lum + 1] == offsets[lum]:
+                out[li, 0] = 1.0  # no samples: the cluster's own BRDF
+                continue
+            for j in range(m):
+                atb[j] = 0.0
+                for i in range(m):
+                    ata[j, i] = 0.0
+            for s in range(offsets[lum], offsets[lum + 1]):
+                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
+                dz = u[s, 2] * v[s, 2]
+                for j in range(m):
+                    for c in range(3):
+                        vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
+                for j in range(m):
+                    for c in range(3):
+                        mv[j, c] = mat[c, 0] * vals[j, 0] + mat[c, 1] * vals[j, 1] + mat[c, 2] * vals[j, 2]
+                    atb[j] += mv[j, 0] * r[s, 0] + mv[j, 1] * r[s, 1] + mv[j, 2] * r[s, 2]
+                    for i in range(j + 1):
+                        q = mv[j, 0] * vals[i, 0] + mv[j, 1] * vals[i, 1] + mv[j, 2] * vals[i, 2]
+                        ata[j, i] += q
+                        if i != j:
+                            ata[i, j] += q
+            nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+            for j in range(m):
+                out[li, j] = x[j]
+
+
+def project(basis, nbasis, cluster, offsets, u, v, r, sel=None,
+            intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT) -> np.ndarray:
+    """Eq. 7: non-negative basis weights of every (selected) lumitexel.
+
+    Parameters
+    ----------
+    basis : (C, B, 3, P) per-cluster bases (slots >= nbasis[c] unused)
+    nbasis : (C,) int number of valid basis BRDFs per cluster
+    cluster : (n_sel,) int cluster of each selected lumitexel
+    sel : (n_sel,) int64 lumitexels (None = all)
+
+    Returns
+    -------
+    weights : (n_sel, B) float32, zero beyond the cluster's basis size
+    """
+    sel = ft._sel(offsets, sel)
+    u, v, r = ft._arrays(u, v, r)
+    out = np.zeros((len(sel), basis.shape[1]), dtype=np.float32)
+    _project_kernel(np.ascontiguousarray(basis, dtype=np.float64), np.ascontiguousarray(nbasis, np.int64),
+                    np.ascontiguousarray(cluster, np.int32), sel, offsets, u, v, r,
+                    ft.error_matrix(intensity_weight), out)
+    return out
+
+
+# --------------------------------------------------------------------------- basis
+def cluster_adjacency(cluster, texel, n_clusters: int) -> np.ndarray:
+    """Number of 4-neighbour texel pairs between clusters, (C, C) int64 symmetric, zero diagonal."""
+    texel = np.asarray(texel, dtype=np.int64)
+    if len(texel) == 0:
+        return np.zeros((n_clusters, n_clusters), np.int64)
+    width = int(texel[:, 0].max()) + 2
+    key = texel[:, 1] * width + texel[:, 0]
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    counts = np.zeros((n_clusters, n_clusters), np.int64)
+    for dk in (1, width):  # right and lower neighbour: every adjacent pair once
+        pos = np.searchsorted(skey, key + dk)
+        pos = np.minimum(pos, len(skey) - 1)
+        hit = skey[pos] == key + dk
+        a = cluster[hit]
+        b = cluster[order[pos[hit]]]
+        diff = a != b
+        np.add.at(counts, (a[diff], b[diff]), 1)
+    return counts + counts.T
+
+
+def build_bases(cluster_params, cluster, texel, basis_size: int = 6, delta: float = 0.2):
+    """Per-cluster bases of BRDFs (see module docstring for the order).
+
+    Parameters
+    ----------
+    cluster_params : (C, 3, P) cluster BRDFs
+    cluster : (L,) int cluster per lumitexel; texel : (L, 2) int (column, row)
+    basis_size : int, at most this many BRDFs per basis (>= 1)
+    delta : relative change of rho_d and N of the two variants
+
+    Returns
+    -------
+    basis : (C, B, 3, P) float64, B = basis_size, unused slots zero
+    nbasis : (C,) int64
+    """
+    cp = np.asarray(cluster_params, dtype=np.float64)
+    n_c, _, p = cp.shape
+    adj = cluster_adjacency(np.asarray(cluster), texel, n_c)
+    lb, ub = ft._internal_bounds(cp.shape[1:])
+    x = ((ft._to_internal(cp) - lb) / (ub - lb)).reshape(n_c, -1)
+    dist = np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1))
+    basis = np.zeros((n_c, basis_size, 3, p))
+    nbasis = np.zeros(n_c, np.int64)
+    for k in range(n_c):  # loop over clusters (a handful), not lumitexels
+        cand = [cp[k]]
+        for sgn in (1.0, -1.0):
+            var = cp[k].copy()
+            var[:, 0] *= 1.0 + sgn * delta
+            var[:, 3::3] *= 1.0 + sgn * delta
+            cand.append(ft.make_feasible(var))
+        neigh = [j for j in np.argsort(-adj[k], kind="stable") if adj[k, j] > 0 and j != k]
+        similar = [j for j in np.argsort(dist[k], kind="stable") if j != k]
+        cand += [cp[j] for j in neigh] + [cp[j] for j in similar]
+        chosen = []
+        for c in cand:
+            if len(chosen) == basis_size:
+                break
+            if not any(np.allclose(c, q, rtol=1e-9, atol=1e-12) for q in chosen):
+                chosen.append(c)
+        basis[k, :len(chosen)] = chosen
+        nbasis[k] = len(chosen)
+    return basis, nbasis
+
+
+def refine_basis(basis_k, offsets, u, v, r, members, iterations: int = 30,
+                 intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT):
+    """PFA (eq. 8): optimise a cluster's m basis BRDFs, re-projecting inside every evaluation.
+
+    Parameters
+    ----------
+    basis_k : (m, 3, P) the cluster's basis
+    members : (n,) int64 lumitexels of the cluster used for the refinement
+
+    Returns
+    -------
+    basis : (m, 3, P) float64 refined basis
+    sse : float, weighted SSE over the members after refinement
+    """
+    basis_k = np.asarray(basis_k, dtype=np.float64)
+    m = basis_k.shape[0]
+    zeros = np.zeros(len(members), np.int32)
+    nb = np.array([m], np.int64)
+
+    def objective(p):
+        w = project(p[None], nb, zeros, offsets, u, v, r, members, intensity_weight)
+        sse, grad, _ = ft.combo_objective(p, w, offsets, u, v, r, members, intensity_weight)
+        return sse, grad
+
+    p, val, _ = ft.minimize_brdfs(objective, basis_k, maxeval=iterations)
+    return p, val

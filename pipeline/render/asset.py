@@ -1,0 +1,450 @@
+"""Read a ``LafortuneSVBRDFAPI`` asset (a USD stage and its textures) into arrays.
+
+This module reads ONLY what a DCC would read: the USD stage and the texture files its asset
+paths name, never the fitter's data files. The schema contract:
+
+Material prim with ``LafortuneSVBRDFAPI`` applied
+    ``int lafortune:lobeCount`` K, ``int lafortune:clusterCount`` C, ``int lafortune:basisCount`` B;
+    ``asset lafortune:indexTexture``: one-channel 16-bit integer image, cluster id per texel;
+    ``int lafortune:emptyIndex``: the id of texels on no surface;
+    ``asset[] lafortune:weightTextures``: one float EXR per cluster, B channels, zero outside
+    its cluster (with gutters, so bilinear lookups are correct);
+    ``color3f[] lafortune:diffuse`` (C*B, rho_d), ``lafortune:cxy``, ``lafortune:cz``,
+    ``lafortune:exponent`` (C*B*K each, ordered cluster, then basis, then lobe);
+    ``token lafortune:uvPrimvar`` (usually ``st``).
+Mesh
+    the ``UsdGeomMesh`` bound to that material (``UsdShade.MaterialBindingAPI``), or the first
+    mesh of the stage: points, faceVertexIndices, normals, the uv primvar (any interpolation,
+    indexed or not); transformed to world space by the prim's local-to-world matrix.
+
+BRDF at a surface point (seed eq. 2 per basis): ``f = sum_b w_b f_(c,b)`` with ``c`` the index
+texel containing the point (nearest, never filtered: ids are labels) and ``w`` the bilinear
+lookup in cluster ``c``'s weight texture, evaluated in the frame of the interpolated normal.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import conventions
+from ..brdf import lafortune
+
+#: Name of the applied API schema that marks the material.
+SCHEMA = "LafortuneSVBRDFAPI"
+NAMESPACE = "lafortune:"
+
+
+class AssetError(ValueError):
+    """An asset that does not follow the schema contract (names the prim / attribute / file)."""
+
+
+@dataclass
+class LafortuneAsset:
+    """A Lafortune SVBRDF asset as arrays (world space).
+
+    Attributes
+    ----------
+    path : the stage's root layer file (or "<in-memory>").
+    vertices : (nv, 3) float64, world coordinates.
+    faces : (nf, 3) int32, triangles (polygons are fan-triangulated).
+    corner_normals : (nf, 3, 3) float64, unit world-space shading normal at each triangle corner.
+    corner_st : (nf, 3, 2) float64, texture coordinates at each triangle corner.
+    index : (h, w) int32, cluster id per texel (row 0 at the top, USD t = 1).
+    empty_index : int, id of texels on no surface.
+    weights : list of C arrays (hc, wc, B) float32, one basis-weight texture per cluster.
+    params : (C, B, 3, P) float64, the Lafortune parameters of every basis BRDF, P = 1 + 3K.
+    material_prim, mesh_prims : prim paths read (for messages).
+    """
+
+    path: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    corner_normals: np.ndarray
+    corner_st: np.ndarray
+    index: np.ndarray
+    empty_index: int
+    weights: list
+    params: np.ndarray
+    material_prim: str = ""
+    mesh_prims: tuple = ()
+
+    @property
+    def cluster_count(self) -> int:
+        return self.params.shape[0]
+
+    @property
+    def basis_count(self) -> int:
+        return self.params.shape[1]
+
+    @property
+    def lobe_count(self) -> int:
+        return lafortune.lobe_count(self.params)
+
+    def st_at(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """Texture coordinates ``(n, 2)`` at hit points (``face (n,)``, Embree ``bary (n, 2)``)."""
+        return _corner_interpolate(self.corner_st, face, bary)
+
+    def lookup(self, st: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cluster ids and basis weights at texture coordinates.
+
+        Parameters
+        ----------
+        st : (n, 2) float, USD texture coordinates.
+
+        Returns
+        -------
+        cluster : (n,) int32, nearest index texel (``empty_index`` off the atlas).
+        weights : (n, B) float64, bilinear lookup in the cluster's weight texture (0 where empty).
+        """
+        cluster = lookup_nearest(self.index, st)
+        weights = np.zeros((len(st), self.basis_count))
+        for c in np.unique(cluster):
+            if 0 <= c < self.cluster_count:
+                sel = cluster == c
+                weights[sel] = lookup_bilinear(self.weights[c], st[sel])
+        return cluster, weights
+
+    def brdf(self, surface, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """BRDF values at hit points: the renderer's "BRDF callable".
+
+        Parameters
+        ----------
+        surface : an object with ``face (n,)`` and ``bary (n, 2)`` (see ``renderer.SurfacePoints``).
+        u, v : (n, 3) float, unit light / view directions in the local shading frame.
+
+        Returns
+        -------
+        f : (n, 3) float64; zero on texels of no cluster (``empty_index``).
+        """
+        cluster, weights = self.lookup(self.st_at(surface.face, surface.bary))
+        return evaluate_svbrdf(self.params, cluster, weights, u, v)
+
+
+# --------------------------------------------------------------------------- evaluation
+def evaluate_svbrdf(params: np.ndarray, cluster: np.ndarray, weights: np.ndarray,
+                    u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``f = sum_b w_b f_(c,b)(u, v)`` per sample (seed eq. 2 for each basis BRDF).
+
+    Parameters
+    ----------
+    params : (C, B, 3, P) float, basis BRDFs per cluster.
+    cluster : (n,) int, cluster id per sample; ids outside ``0..C-1`` give f = 0.
+    weights : (n, B) float, basis weights.
+    u, v : (n, 3) float, local light / view directions.
+
+    Returns
+    -------
+    f : (n, 3) float64
+    """
+    f = np.zeros((len(cluster), 3))
+    n_clusters, n_basis = params.shape[:2]
+    for c in np.unique(cluster):
+        if not 0 <= c < n_clusters:
+            continue
+        sel = np.flatnonzero(cluster == c)
+        uc, vc = np.ascontiguousarray(u[sel], dtype=np.float64), np.ascontiguousarray(v[sel], dtype=np.float64)
+        for b in range(n_basis):
+            f[sel] += weights[sel, b, None] * lafortune.evaluate(params[c, b], uc, vc)
+    return f
+
+
+# --------------------------------------------------------------------------- texture lookups
+def lookup_nearest(texture: np.ndarray, st: np.ndarray) -> np.ndarray:
+    """Value of the texel containing each ``st`` (no filtering), clamped to the image.
+
+    Parameters
+    ----------
+    texture : (h, w) array, row 0 at the top.
+    st : (n, 2) float, USD texture coordinates ((0, 0) = lower-left).
+
+    Returns
+    -------
+    (n,) values of ``texture``'s dtype.
+    """
+    height, width = texture.shape[:2]
+    xy = conventions.st_to_texel(st, width, height)
+    col = np.clip(np.floor(xy[:, 0]).astype(np.int64), 0, width - 1)
+    row = np.clip(np.floor(xy[:, 1]).astype(np.int64), 0, height - 1)
+    return texture[row, col]
+
+
+def lookup_bilinear(texture: np.ndarray, st: np.ndarray) -> np.ndarray:
+    """Bilinear lookup between texel centres, clamped at the image border.
+
+    Parameters
+    ----------
+    texture : (h, w, c) float.
+    st : (n, 2) float, USD texture coordinates.
+
+    Returns
+    -------
+    (n, c) float64
+    """
+    height, width = texture.shape[:2]
+    xy = conventions.st_to_texel(st, width, height) - 0.5  # lattice of texel centres
+    x0 = np.floor(xy[:, 0])
+    y0 = np.floor(xy[:, 1])
+    fx = (xy[:, 0] - x0)[:, None]
+    fy = (xy[:, 1] - y0)[:, None]
+    x0 = x0.astype(np.int64)
+    y0 = y0.astype(np.int64)
+    xa, xb = np.clip(x0, 0, width - 1), np.clip(x0 + 1, 0, width - 1)
+    ya, yb = np.clip(y0, 0, height - 1), np.clip(y0 + 1, 0, height - 1)
+    tex = texture.astype(np.float64, copy=False)
+    top = tex[ya, xa] * (1.0 - fx) + tex[ya, xb] * fx
+    bottom = tex[yb, xa] * (1.0 - fx) + tex[yb, xb] * fx
+    return top * (1.0 - fy) + bottom * fy
+
+
+def read_index_texture(path: str | Path) -> np.ndarray:
+    """Read a one-channel integer index texture exactly.
+
+    Returns
+    -------
+    (h, w) int32, row 0 at the top.
+
+    Raises
+    ------
+    AssetError when the file is missing, unreadable or not an integer image.
+    """
+    import OpenImageIO as oiio
+
+    source = oiio.ImageInput.open(str(path))
+    if source is None:
+        raise AssetError(f"{path}: cannot read index texture: {oiio.geterror()}")
+    try:
+        spec = source.spec()
+        base = spec.format.basetype
+        if base in (oiio.HALF, oiio.FLOAT, oiio.DOUBLE):
+            raise AssetError(f"{path}: index texture must be an integer image, got {spec.format}")
+        # Read in the file's own integer type: no normalisation, ids come back exactly.
+        native = "uint32" if base in (oiio.UINT32, oiio.INT32) else "uint16"
+        pixels = source.read_image(native)
+    finally:
+        source.close()
+    if pixels is None:
+        raise AssetError(f"{path}: cannot decode index texture")
+    pixels = np.asarray(pixels).reshape(spec.height, spec.width, -1)
+    return pixels[..., 0].astype(np.int32)
+
+
+def read_weight_texture(path: str | Path) -> np.ndarray:
+    """Read a float weight texture ``(h, w, channels)`` float32 (row 0 at the top)."""
+    import OpenImageIO as oiio
+
+    buf = oiio.ImageBuf(str(path))
+    pixels = buf.get_pixels(oiio.FLOAT)
+    if buf.has_error or pixels is None:
+        raise AssetError(f"{path}: cannot read weight texture: {buf.geterror()}")
+    spec = buf.spec()
+    return np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, -1)
+
+
+# --------------------------------------------------------------------------- USD reading
+def find_material(stage):
+    """The first prim with ``LafortuneSVBRDFAPI`` applied.
+
+    The schema may not be registered in the reading process (a DCC without the plugin), so the
+    authored ``apiSchemas`` list is consulted as well as ``GetAppliedSchemas``.
+    """
+    for prim in stage.Traverse():
+        applied = list(prim.GetAppliedSchemas())
+        listop = prim.GetMetadata("apiSchemas")
+        if listop is not None:
+            applied += list(listop.ApplyOperations([]))
+        if SCHEMA in applied:
+            return prim
+    raise AssetError(f"{_stage_name(stage)}: no prim has {SCHEMA} applied")
+
+
+def _stage_name(stage) -> str:
+    return stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
+
+
+def _attribute(prim, name: str, required: bool = True):
+    attr = prim.GetAttribute(NAMESPACE + name)
+    value = attr.Get() if attr else None
+    if value is None and required:
+        raise AssetError(f"{prim.GetPath()}: missing attribute {NAMESPACE}{name}")
+    return value
+
+
+def _resolve(stage, prim, name: str, asset_path) -> Path:
+    """An asset path -> an existing file (USD's resolution, else relative to the root layer)."""
+    resolved = asset_path.resolvedPath
+    if not resolved and asset_path.path:
+        candidate = Path(asset_path.path)
+        if not candidate.is_absolute() and stage.GetRootLayer().realPath:
+            candidate = Path(stage.GetRootLayer().realPath).parent / candidate
+        resolved = str(candidate) if candidate.is_file() else ""
+    if not resolved:
+        raise AssetError(f"{prim.GetPath()}.{NAMESPACE}{name}: texture file {asset_path.path!r} not found")
+    return Path(resolved)
+
+
+def _bound_meshes(stage, material):
+    """Meshes bound to ``material``; the first mesh of the stage when none is bound."""
+    from pxr import UsdGeom, UsdShade
+
+    meshes = [prim for prim in stage.Traverse() if prim.IsA(UsdGeom.Mesh)]
+    if not meshes:
+        raise AssetError(f"{_stage_name(stage)}: the stage has no UsdGeomMesh")
+    bound = []
+    for prim in meshes:
+        target, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+        if target and target.GetPrim().GetPath() == material.GetPath():
+            bound.append(prim)
+    return bound or meshes[:1]
+
+
+def _fan_triangles(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fan triangulation of polygons: face-vertex positions of every triangle corner.
+
+    Returns
+    -------
+    corners : (nt, 3) int64, indices into the flat faceVertexIndices array.
+    polygon : (nt,) int64, the polygon each triangle comes from (for uniform primvars).
+    """
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    tri_per_poly = np.maximum(counts - 2, 0)
+    polygon = np.repeat(np.arange(len(counts)), tri_per_poly)
+    first = np.repeat(starts, tri_per_poly)
+    k = np.arange(len(polygon)) - np.repeat(np.cumsum(tri_per_poly) - tri_per_poly, tri_per_poly)
+    corners = np.stack([first, first + k + 1, first + k + 2], axis=1)
+    return corners, polygon
+
+
+def _per_corner(values: np.ndarray, interpolation: str, vertex_ids: np.ndarray,
+                corners: np.ndarray, polygon: np.ndarray, where: str) -> np.ndarray:
+    """Expand a (flattened) primvar to triangle corners ``(nt, 3, c)``."""
+    if interpolation in ("vertex", "varying"):
+        table = vertex_ids
+    elif interpolation == "faceVarying":
+        table = corners
+    elif interpolation == "uniform":
+        table = np.repeat(polygon[:, None], 3, axis=1)
+    elif interpolation == "constant":
+        table = np.zeros_like(corners)
+    else:
+        raise AssetError(f"{where}: unsupported interpolation {interpolation!r}")
+    if table.size and table.max() >= len(values):
+        raise AssetError(f"{where}: {len(values)} values for {interpolation} interpolation is too few")
+    return values[table]
+
+
+def _read_mesh(prim, uv_name: str):
+    """One mesh prim -> world vertices, triangles, corner normals, corner st."""
+    from pxr import Usd, UsdGeom
+
+    from ..geometry.mesh import vertex_normals
+    from ..usdio import from_gf_matrix
+
+    mesh = UsdGeom.Mesh(prim)
+    where = str(prim.GetPath())
+    points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), dtype=np.int64)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
+    if points.size == 0 or indices.size == 0:
+        raise AssetError(f"{where}: empty mesh")
+    corners, polygon = _fan_triangles(counts)
+    faces = indices[corners]
+    transform = from_gf_matrix(mesh.ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
+    linear = transform[:3, :3]
+    world = points @ linear.T + transform[:3, 3]
+
+    primvars = UsdGeom.PrimvarsAPI(prim)
+    normal_primvar = primvars.GetPrimvar("normals")
+    if normal_primvar and normal_primvar.HasValue():  # primvars:normals wins over normals (USD rule)
+        normals = np.asarray(normal_primvar.ComputeFlattened(), dtype=np.float64)
+        interpolation = normal_primvar.GetInterpolation()
+    elif mesh.GetNormalsAttr().HasValue():
+        normals = np.asarray(mesh.GetNormalsAttr().Get(), dtype=np.float64)
+        interpolation = mesh.GetNormalsInterpolation()
+    else:  # smooth normals in world space, as a DCC shows a mesh without authored normals
+        normals = vertex_normals(world, faces)
+        interpolation, linear = "vertex", np.eye(3)
+    corner_normals = _per_corner(normals, interpolation, faces, corners, polygon, f"{where}.normals")
+    corner_normals = corner_normals @ np.linalg.inv(linear)  # normals transform by the inverse transpose
+    corner_normals /= np.maximum(np.linalg.norm(corner_normals, axis=-1, keepdims=True), 1e-300)
+
+    uv = primvars.GetPrimvar(uv_name)
+    if not uv or not uv.HasValue():
+        raise AssetError(f"{where}: missing primvars:{uv_name} (lafortune:uvPrimvar)")
+    st = np.asarray(uv.ComputeFlattened(), dtype=np.float64).reshape(-1, 2)
+    corner_st = _per_corner(st, uv.GetInterpolation(), faces, corners, polygon, f"{where}.primvars:{uv_name}")
+    return world, faces.astype(np.int32), corner_normals, corner_st
+
+
+def _read_params(prim, clusters: int, bases: int, lobes: int) -> np.ndarray:
+    """The colour arrays -> ``(C, B, 3, P)`` Lafortune parameters."""
+    arrays = {}
+    for name, length in (("diffuse", clusters * bases), ("cxy", clusters * bases * lobes),
+                         ("cz", clusters * bases * lobes), ("exponent", clusters * bases * lobes)):
+        values = np.asarray(_attribute(prim, name), dtype=np.float64).reshape(-1, 3)
+        if len(values) != length:
+            raise AssetError(f"{prim.GetPath()}.{NAMESPACE}{name}: expected {length} colours, got {len(values)}")
+        arrays[name] = values
+    rho_d = arrays["diffuse"].reshape(clusters, bases, 3)
+    lobe_shape = (clusters, bases, lobes, 3)
+    return lafortune.join_params(rho_d, arrays["cxy"].reshape(lobe_shape), arrays["cz"].reshape(lobe_shape),
+                                 arrays["exponent"].reshape(lobe_shape)).astype(np.float64)
+
+
+def load_asset(stage_or_path) -> LafortuneAsset:
+    """Read a Lafortune SVBRDF asset.
+
+    Parameters
+    ----------
+    stage_or_path : a ``Usd.Stage`` or the path of a USD file.
+
+    Raises
+    ------
+    AssetError naming the prim, attribute or file that breaks the contract.
+    """
+    from pxr import Usd
+
+    stage = stage_or_path
+    if not isinstance(stage, Usd.Stage):
+        if not Path(stage_or_path).is_file():
+            raise AssetError(f"{stage_or_path}: asset file not found")
+        stage = Usd.Stage.Open(str(stage_or_path))
+    material = find_material(stage)
+    lobes = int(_attribute(material, "lobeCount"))
+    clusters = int(_attribute(material, "clusterCount"))
+    bases = int(_attribute(material, "basisCount"))
+    uv_name = _attribute(material, "uvPrimvar", required=False) or "st"
+    params = _read_params(material, clusters, bases, lobes)
+
+    index = read_index_texture(_resolve(stage, material, "indexTexture", _attribute(material, "indexTexture")))
+    empty = int(_attribute(material, "emptyIndex"))
+    paths = list(_attribute(material, "weightTextures"))
+    if len(paths) != clusters:
+        raise AssetError(f"{material.GetPath()}.{NAMESPACE}weightTextures: {len(paths)} files for {clusters} clusters")
+    weights = []
+    for path in paths:
+        texture = read_weight_texture(_resolve(stage, material, "weightTextures", path))
+        if texture.shape[2] < bases:
+            raise AssetError(f"{path.path}: {texture.shape[2]} channels for {bases} basis weights")
+        weights.append(np.ascontiguousarray(texture[..., :bases]))
+
+    mesh_prims = _bound_meshes(stage, material)
+    parts = [_read_mesh(prim, uv_name) for prim in mesh_prims]
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+    return LafortuneAsset(
+        path=_stage_name(stage),
+        vertices=np.concatenate([p[0] for p in parts]),
+        faces=np.concatenate([p[1] + o for p, o in zip(parts, offsets)]).astype(np.int32),
+        corner_normals=np.concatenate([p[2] for p in parts]),
+        corner_st=np.concatenate([p[3] for p in parts]),
+        index=index, empty_index=empty, weights=weights, params=params,
+        material_prim=str(material.GetPath()),
+        mesh_prims=tuple(str(p.GetPath()) for p in mesh_prims))
+
+
+def _corner_interpolate(corner_values: np.ndarray, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation of per-corner values ``(nf, 3, c)`` at hits -> ``(n, c)``."""
+    tri = corner_values[face]
+    b1, b2 = bary[:, 0:1], bary[:, 1:2]
+    return (1.0 - b1 - b2) * tri[:, 0] + b1 * tri[:, 1] + b2 * tri[:, 2]

@@ -1,0 +1,71 @@
+import numpy as np
+
+from pipeline.brdf import fitting as ft
+from pipeline.brdf import lafortune as lf
+from pipeline.brdf import synthetic as sy
+
+
+def test_single_fit_recovers_gold_with_noise():
+    truth = sy.MATERIAL_LIBRARY["gold"]
+    d = sy.make_lumitexels(truth[None], width=30, height=30, variation=0.0, noise=0.01, seed=1)
+    fit = ft.fit_brdf(d.offsets, d.u, d.v, d.r)
+    np.testing.assert_allclose(fit.params[:, 0], truth[:, 0], rtol=0.05)
+    np.testing.assert_allclose(fit.params[:, 1:3], truth[:, 1:3], rtol=0.01)
+    np.testing.assert_allclose(fit.params[:, 3], truth[:, 3], rtol=0.03)
+
+
+def test_single_fit_recovers_matte_and_covariance_is_sane():
+    truth = sy.MATERIAL_LIBRARY["blue matte"]
+    d = sy.make_lumitexels(truth[None], width=30, height=30, variation=0.0, noise=0.01, seed=2)
+    fit = ft.fit_brdf(d.offsets, d.u, d.v, d.r)
+    np.testing.assert_allclose(fit.params[:, 0], truth[:, 0], rtol=0.05)
+    lobe_true = lf.radiance(truth, d.u[:2000], d.v[:2000])
+    lobe_fit = lf.radiance(fit.params, d.u[:2000], d.v[:2000])
+    assert np.sqrt(np.mean((lobe_true - lobe_fit) ** 2)) < 0.003 * lobe_true.mean() + 1e-4
+    cov, ex = ft.parameter_covariance(fit.params, d.offsets, d.u, d.v, d.r)
+    assert cov.shape == (12, 12)
+    sd = np.sqrt(np.diag(cov)).reshape(3, 4)
+    assert np.all(sd[:, 0] < 0.01) and np.all(np.isfinite(sd))
+    assert ex["sigma2"] > 0
+
+
+def test_objective_gradient_matches_finite_differences():
+    d = sy.make_lumitexels(2, width=8, height=8, seed=4)
+    p = np.stack([sy.MATERIAL_LIBRARY["red plastic"], sy.MATERIAL_LIBRARY["blue matte"]]) * 1.05
+    t = np.random.default_rng(0).uniform(0, 1, (64, 2))
+    _, g, _ = ft.combo_objective(p, t, d.offsets, d.u, d.v, d.r)
+    num = np.zeros_like(g)
+    for idx in np.ndindex(p.shape):
+        h = 1e-6 * max(1.0, abs(p[idx]))
+        pp, pm = p.copy(), p.copy()
+        pp[idx] += h
+        pm[idx] -= h
+        num[idx] = (ft.combo_objective(pp, t, d.offsets, d.u, d.v, d.r)[0]
+                    - ft.combo_objective(pm, t, d.offsets, d.u, d.v, d.r)[0]) / (2 * h)
+    np.testing.assert_allclose(g, num, rtol=1e-4, atol=1e-9)
+
+
+def test_error_matrix_is_intensity_plus_colour():
+    m = ft.error_matrix(3.0)
+    grey = np.ones(3) * 0.1
+    colour = np.array([0.1, -0.1, 0.0])
+    np.testing.assert_allclose(grey @ m @ grey, 3.0 * grey @ grey)
+    np.testing.assert_allclose(colour @ m @ colour, colour @ colour)
+
+
+def test_selection_prefers_highlights_and_is_deterministic():
+    d = sy.make_lumitexels(1, width=40, height=40, samples=4, highlight_fraction=0.1, seed=5)
+    sel = ft.select_lumitexels(d.offsets, d.u, d.v, 300, seed=0)
+    assert len(sel) == 300 and np.all(np.diff(sel) > 0)
+    np.testing.assert_array_equal(sel, ft.select_lumitexels(d.offsets, d.u, d.v, 300, seed=0))
+    score = ft.highlight_score(d.offsets, d.u, d.v)
+    assert score[sel].mean() > 1.2 * score.mean()
+
+
+def test_empty_lumitexels_are_harmless():
+    d = sy.make_lumitexels(1, width=10, height=10, empty_fraction=0.3, seed=6)
+    err = ft.lumitexel_errors(sy.MATERIAL_LIBRARY["red plastic"], d.offsets, d.u, d.v, d.r)
+    empty = np.diff(d.offsets) == 0
+    assert empty.any() and np.all(err[empty] == 0) and np.all(np.isfinite(err))
+    sel = ft.select_lumitexels(d.offsets, d.u, d.v, 1000)
+    assert not np.any(empty[sel])

@@ -1,0 +1,136 @@
+"""A tiny writer of LafortuneSVBRDFAPI assets for test fixtures (not the pipeline's asset stage).
+
+Known per-texel cluster ids, basis weights and basis BRDFs -> textures + a USD stage following
+the schema contract that ``pipeline.render.asset`` reads, so the reader and renderer can be
+tested before (and independently of) the real asset stage.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+
+from pipeline.brdf import lafortune
+from pipeline.imageio import write_image
+from pipeline.usdio import to_gf_matrix
+
+
+def uv_sphere(nlat: int, nlon: int, st_min: float = 0.1, st_max: float = 0.9):
+    """A latitude-longitude unit sphere with an analytic atlas.
+
+    ``s`` grows with longitude, ``t`` = 1 at the north pole (+z), both mapped into
+    ``[st_min, st_max]`` so bilinear lookups never touch the texture border.
+
+    Returns
+    -------
+    points : (nv, 3) float64, unique (poles and seam merged).
+    faces : (nf, 3) int32, counter-clockwise from outside.
+    grid_st : (nlat + 1, nlon + 1, 2) float64, st of the lattice (seam duplicated).
+    corner_grid : (nf, 3) int, index of each triangle corner into the flattened lattice.
+    """
+    theta = np.linspace(0.0, np.pi, nlat + 1)
+    phi = np.linspace(0.0, 2.0 * np.pi, nlon + 1)
+    span = st_max - st_min
+    grid_st = np.stack(np.meshgrid(st_min + span * phi / (2 * np.pi),
+                                   st_min + span * (1.0 - theta / np.pi)), axis=-1)
+
+    def vid(i, j):  # unique vertex of lattice node (latitude i, longitude j)
+        if i == 0:
+            return 0
+        if i == nlat:
+            return 1 + (nlat - 1) * nlon
+        return 1 + (i - 1) * nlon + (j % nlon)
+
+    points = [[0.0, 0.0, 1.0]]
+    for i in range(1, nlat):
+        for j in range(nlon):
+            points.append([np.sin(theta[i]) * np.cos(phi[j]), np.sin(theta[i]) * np.sin(phi[j]), np.cos(theta[i])])
+    points.append([0.0, 0.0, -1.0])
+    faces, corners = [], []
+    for i in range(nlat):
+        for j in range(nlon):
+            a, b, c, d = (i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)
+            for tri in ((a, b, c), (a, c, d)):
+                ids = [vid(*n) for n in tri]
+                if len(set(ids)) == 3:  # drop the degenerate halves at the poles
+                    faces.append(ids)
+                    corners.append([n[0] * (nlon + 1) + n[1] for n in tri])
+    return np.array(points), np.array(faces, dtype=np.int32), grid_st, np.array(corners)
+
+
+def write_asset(folder: Path, points: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                st_values: np.ndarray, st_indices: np.ndarray | None, st_interpolation: str,
+                index: np.ndarray, empty_index: int, weights: list, params: np.ndarray,
+                transform: np.ndarray | None = None, name: str = "Obj", uv_primvar: str = "st") -> Path:
+    """Write textures + ``asset.usda`` in ``folder``.
+
+    Parameters
+    ----------
+    points, faces, normals : local-space mesh, (nv, 3), (nf, 3), (nv, 3) vertex normals.
+    st_values : (k, 2) primvar values; ``st_indices`` (nf*3,) for an indexed primvar or None.
+    st_interpolation : "vertex" or "faceVarying".
+    index : (h, w) uint16 cluster ids; weights : C arrays (h', w', B); params : (C, B, 3, P).
+    transform : (4, 4) column-vector local-to-world matrix of the mesh's parent Xform.
+
+    Returns
+    -------
+    The USD file path.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_image(folder / "index.png", np.asarray(index, dtype=np.uint16), "uint16")
+    weight_files = []
+    for c, texture in enumerate(weights):
+        write_image(folder / f"weights_{c:02d}.exr", np.asarray(texture, dtype=np.float32), "float")
+        weight_files.append(f"./weights_{c:02d}.exr")
+
+    path = folder / "asset.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    root = UsdGeom.Xform.Define(stage, f"/{name}")
+    stage.SetDefaultPrim(root.GetPrim())
+    if transform is not None:
+        root.AddTransformOp().Set(to_gf_matrix(transform))
+    mesh = UsdGeom.Mesh.Define(stage, f"/{name}/Geom/Mesh")
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(points, dtype=np.float32)))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, dtype=np.int32)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(faces, dtype=np.int32).ravel()))
+    mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(normals, dtype=np.float32)))
+    mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(uv_primvar, Sdf.ValueTypeNames.TexCoord2fArray,
+                                                     st_interpolation)
+    primvar.Set(Vt.Vec2fArray.FromNumpy(np.asarray(st_values, dtype=np.float32)))
+    if st_indices is not None:
+        primvar.SetIndices(Vt.IntArray.FromNumpy(np.asarray(st_indices, dtype=np.int32)))
+
+    material = UsdShade.Material.Define(stage, f"/{name}/Looks/SVBRDF")
+    prim = material.GetPrim()
+    prim.AddAppliedSchema("LafortuneSVBRDFAPI")
+    n_clusters, n_basis = params.shape[:2]
+    rho_d, cxy, cz, exponent = lafortune.split_params(params)  # (C, B, 3), (C, B, K, 3) ...
+    ints = {"lobeCount": lafortune.lobe_count(params), "clusterCount": n_clusters,
+            "basisCount": n_basis, "emptyIndex": empty_index}
+    for key, value in ints.items():
+        prim.CreateAttribute(f"lafortune:{key}", Sdf.ValueTypeNames.Int).Set(int(value))
+    colours = {"diffuse": rho_d, "cxy": cxy, "cz": cz, "exponent": exponent}
+    for key, value in colours.items():
+        prim.CreateAttribute(f"lafortune:{key}", Sdf.ValueTypeNames.Color3fArray).Set(
+            Vt.Vec3fArray.FromNumpy(np.asarray(value, dtype=np.float32).reshape(-1, 3)))
+    prim.CreateAttribute("lafortune:indexTexture", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath("./index.png"))
+    prim.CreateAttribute("lafortune:weightTextures", Sdf.ValueTypeNames.AssetArray).Set(
+        Sdf.AssetPathArray(weight_files))
+    prim.CreateAttribute("lafortune:uvPrimvar", Sdf.ValueTypeNames.Token).Set(uv_primvar)
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    stage.GetRootLayer().Save()
+    return path
+
+
+def random_params(rng: np.random.Generator, clusters: int, bases: int, lobes: int) -> np.ndarray:
+    """Plausible Lafortune bases ``(C, B, 3, 1 + 3K)`` float32-exact (as USD stores them)."""
+    rho_d = rng.uniform(0.02, 0.3, (clusters, bases, 3))
+    cxy = -rng.uniform(0.6, 1.0, (clusters, bases, lobes, 1)) * np.ones(3)
+    cz = rng.uniform(0.6, 1.0, (clusters, bases, lobes, 1)) * np.ones(3)
+    exponent = rng.uniform(5.0, 40.0, (clusters, bases, lobes, 1)) * np.ones(3)
+    params = lafortune.join_params(rho_d, cxy, cz, exponent)
+    return params.astype(np.float32).astype(np.float64)

@@ -1,0 +1,123 @@
+"""Capture manifest v1: every class of bad input gives one clear error naming file, shot and key,
+a non-zero exit, and nothing written."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.manifest import ManifestError, load_manifest
+
+
+def _edit(manifest, change):
+    data = json.loads(manifest.read_text())
+    change(data)
+    manifest.write_text(json.dumps(data))
+    return manifest
+
+
+def _ingest_fails(manifest, tmp_path, capsys, *expected):
+    out = tmp_path / "out"
+    code = main(["-q", "ingest", str(manifest), "-o", str(out)])
+    err = capsys.readouterr().err
+    assert code != 0
+    assert str(manifest.name) in err
+    for text in expected:
+        assert text in err, err
+    assert not out.exists() or not any(out.rglob("*")), "nothing may be written when validation fails"
+    return err
+
+
+def test_valid_manifest_loads(small_capture):
+    capture = load_manifest(small_capture)
+    assert capture.name == "blob" and len(capture.shots) == 3
+    assert capture.shots[0].light.kind == "point"
+    np.testing.assert_allclose(capture.shots[0].light.intensity, [0.30, 0.29, 0.27])
+
+
+def test_missing_key_names_shot_and_key(small_capture, tmp_path, capsys):
+    _edit(small_capture, lambda d: d["shots"][1]["camera"].pop("fx"))
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[1].camera.fx", "missing")
+
+
+def test_missing_top_level_key(small_capture, tmp_path, capsys):
+    _edit(small_capture, lambda d: d.pop("color_space"))
+    _ingest_fails(small_capture, tmp_path, capsys, "color_space", "missing")
+
+
+def test_wrong_type(small_capture, tmp_path, capsys):
+    _edit(small_capture, lambda d: d["shots"][2]["camera"].__setitem__("width", "512"))
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[2].camera.width", "integer")
+
+
+def test_non_finite_number(small_capture, tmp_path, capsys):
+    text = small_capture.read_text().replace('"cx": 256.0', '"cx": NaN', 1)
+    small_capture.write_text(text)
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[0].camera.cx", "non-finite")
+
+
+def test_rotation_not_orthonormal(small_capture, tmp_path, capsys):
+    _edit(small_capture, lambda d: d["shots"][1]["camera"]["world_to_camera"][0].__setitem__(0, 0.9))
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[1].camera.world_to_camera", "orthonormal")
+
+
+def test_image_missing(small_capture, tmp_path, capsys):
+    (small_capture.parent / "images" / "train_001.exr").unlink()
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[1].image", "not found")
+
+
+def test_image_unreadable(small_capture, tmp_path, capsys):
+    (small_capture.parent / "images" / "train_002.exr").write_bytes(b"not an image at all")
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[2].image", "cannot read")
+
+
+def test_image_size_mismatch(small_capture, tmp_path, capsys):
+    _edit(small_capture, lambda d: d["shots"][0]["camera"].__setitem__("width", 500))
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[0].image", "500x512")
+
+
+def test_mesh_missing(small_capture, tmp_path, capsys):
+    (small_capture.parent / "mesh.ply").unlink()
+    _ingest_fails(small_capture, tmp_path, capsys, "mesh", "not found")
+
+
+def test_mesh_without_triangles(small_capture, tmp_path, capsys):
+    (small_capture.parent / "mesh.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 0\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+    _ingest_fails(small_capture, tmp_path, capsys, "mesh", "no triangles")
+
+
+def test_path_leaving_folder_refused_unless_allowed(small_capture, tmp_path, capsys):
+    outside = tmp_path / "elsewhere.exr"
+    shutil.copy(small_capture.parent / "images" / "train_000.exr", outside)
+    _edit(small_capture, lambda d: d["shots"][0].__setitem__("image", "../elsewhere.exr"))
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[0].image", "leaves the manifest's folder")
+    assert load_manifest(small_capture, allow_outside_paths=True).shots[0].image == outside.resolve()
+
+
+def test_every_problem_reported_at_once(small_capture):
+    def change(d):
+        d["shots"][0]["camera"].pop("fy")
+        d["shots"][2]["light"] = {"position": [0, 0, "x"]}
+    _edit(small_capture, change)
+    with pytest.raises(ManifestError) as info:
+        load_manifest(small_capture)
+    assert len(info.value.problems) == 2
+    assert any("shots[0].camera.fy" in p for p in info.value.problems)
+    assert any("shots[2].light.position[2]" in p for p in info.value.problems)
+
+
+def test_not_json(small_capture, tmp_path, capsys):
+    small_capture.write_text("{ this is not json")
+    _ingest_fails(small_capture, tmp_path, capsys, "not valid JSON")
+
+
+def test_light_intensity_override_and_default(small_capture):
+    _edit(small_capture, lambda d: d["shots"][1]["light"].__setitem__("intensity", [1, 2, 3]))
+    capture = load_manifest(small_capture)
+    np.testing.assert_allclose(capture.shots[1].light.intensity, [1, 2, 3])
+    np.testing.assert_allclose(capture.shots[0].light.intensity, [0.30, 0.29, 0.27])

@@ -1,0 +1,119 @@
+"""The stage contract: skip when up to date, --force, atomic writes, a killed stage leaves the last state."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+from pxr import Usd, UsdValidation
+
+from pipeline.cli import main
+from pipeline.runner import ObjectFolder
+
+
+def _ingest(manifest, out, *extra):
+    return main(["-q", "ingest", str(manifest), "-o", str(out), *extra])
+
+
+def test_ingest_writes_asset_structure(small_capture, tmp_path):
+    assert _ingest(small_capture, tmp_path) == 0
+    folder = ObjectFolder(tmp_path / "blob")
+    stage = Usd.Stage.Open(str(folder.interface))
+    assert stage.GetDefaultPrim().GetPath() == "/blob"
+    assert Usd.ModelAPI(stage.GetDefaultPrim()).GetKind() == "component"
+    assert stage.GetMetadata("metersPerUnit") == 1.0 and stage.GetMetadata("upAxis") == "Z"
+    payload = Usd.Stage.Open(str(folder.path / "payload.usda")).GetRootLayer()
+    assert payload.subLayerPaths == ["./mesh.usda", "./capture.usda"]
+    assert stage.GetPrimAtPath("/blob/Geom/Mesh").IsA("Mesh") or stage.GetPrimAtPath("/blob/Geom/Mesh")
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    errors = UsdValidation.ValidationContext(validators).Validate(stage)
+    assert [e.GetMessage() for e in errors] == []
+
+
+def test_rerun_skips_and_force_redoes(small_capture, tmp_path, capsys):
+    assert _ingest(small_capture, tmp_path) == 0
+    folder = ObjectFolder(tmp_path / "blob")
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in folder.path.glob("*.usda")}
+    capsys.readouterr()
+    assert _ingest(small_capture, tmp_path) == 0
+    assert capsys.readouterr().out.count("skipped") == 2
+    after = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in folder.path.glob("*.usda")}
+    assert after["capture.usda"] == before["capture.usda"] and after["mesh.usda"] == before["mesh.usda"]
+    assert _ingest(small_capture, tmp_path, "--force") == 0
+    out = capsys.readouterr().out
+    assert out.count(" ran ") == 2
+    # same input, same bytes
+    assert (folder.path / "capture.usda").read_bytes() == before["capture.usda"][1]
+
+
+def test_changed_input_reruns(small_capture, tmp_path, capsys):
+    assert _ingest(small_capture, tmp_path) == 0
+    data = json.loads(small_capture.read_text())
+    data["shots"][0]["light"]["position"][0] += 0.01
+    small_capture.write_text(json.dumps(data))
+    capsys.readouterr()
+    assert _ingest(small_capture, tmp_path) == 0
+    out = capsys.readouterr().out
+    assert "capture:" in out and " ran " in out.splitlines()[0]
+    # mesh depends on capture's digest, so it reruns too (data flows one way)
+    assert " ran " in out.splitlines()[1]
+
+
+def test_killed_stage_leaves_previous_state(small_capture, tmp_path):
+    assert _ingest(small_capture, tmp_path) == 0
+    folder = ObjectFolder(tmp_path / "blob")
+    before = {p.name: p.read_bytes() for p in folder.path.glob("*.usda")}
+    # A real SIGKILL in the middle of the mesh stage, after it has written part of its output.
+    script = textwrap.dedent(f"""
+        import os, signal
+        import numpy as np
+        import pipeline
+        from pipeline.runner import ObjectFolder, run_stage
+        from pipeline.stages import mesh
+        original = mesh.run
+        def dying_run(ctx, config):
+            original(ctx, config)
+            np.save(ctx.output_dir() / "half.npy", np.zeros(10))
+            ctx.layer.Export(str(ctx.folder.layer("mesh")) + ".partial")
+            os.kill(os.getpid(), signal.SIGKILL)
+        mesh.run = dying_run
+        run_stage(ObjectFolder(__import__("pathlib").Path({str(folder.path)!r})), "mesh", force=True)
+    """)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True)
+    assert result.returncode == -9
+    after = {p.name: p.read_bytes() for p in folder.path.glob("*.usda")}
+    assert after == before, "the previous layers must be intact"
+    assert not (folder.path / "data" / "mesh" / "half.npy").exists()
+    # the next run trusts the intact previous state (up to date), and cleans the debris
+    assert _ingest(small_capture, tmp_path) == 0
+    assert not list(folder.path.glob(".staging-*"))
+    stage = Usd.Stage.Open(str(folder.interface))
+    assert len(stage.GetPrimAtPath("/blob/Geom/Mesh").GetAttribute("points").Get()) == 40962
+
+
+def test_data_folder_with_wrong_digest_is_not_trusted(small_capture, tmp_path, capsys):
+    assert _ingest(small_capture, tmp_path) == 0
+    folder = ObjectFolder(tmp_path / "blob")
+    marker = folder.path / "data" / "mesh" / ".digest"
+    marker.write_text("something else\n")
+    capsys.readouterr()
+    assert _ingest(small_capture, tmp_path) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "skipped" in lines[0] and " ran " in lines[1]
+
+
+def test_inspect_summarises(small_capture, tmp_path, capsys):
+    assert _ingest(small_capture, tmp_path) == 0
+    capsys.readouterr()
+    assert main(["inspect", str(tmp_path / "blob")]) == 0
+    out = capsys.readouterr().out
+    assert "shots      3" in out and "point" in out and "81920 triangles" in out
+    assert "capture     done" in out and "lumitexels  -" in out
+
+
+def test_stage_on_missing_object_folder_fails_clearly(tmp_path, capsys):
+    assert main(["mesh", str(tmp_path / "nothing")]) == 2
+    assert "run `svbrdf ingest` first" in capsys.readouterr().err

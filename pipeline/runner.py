@@ -14,6 +14,7 @@ A stage is a module of :mod:`pipeline.stages` with
 ``VERSION``       bumped when the stage's output changes for the same input
 ``Config``        a frozen dataclass, one docstring per field
 ``OUTPUT_DIRS``   optional, folders (relative to the object folder) the stage owns; default ``data/<NAME>``
+``OUTPUT_FILES``  optional, single files at the object folder's top the stage owns (``report.json``)
 ``fingerprint``   optional ``(ctx, config) -> str``: digest of inputs outside the stage (ingest: files)
 ``applies``       optional ``(ctx, config) -> bool``: False skips the stage for this object
 ``run``           ``(ctx, config) -> dict`` of key figures; authors into ``ctx.stage``
@@ -183,7 +184,9 @@ class StageContext:
     stage: Usd.Stage
     layer: Sdf.Layer
     output_dirs: tuple[str, ...]
+    _module: object = None
     _staging: dict = field(default_factory=dict)
+    _staged_files: dict = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -200,6 +203,15 @@ class StageContext:
             staging.mkdir(parents=True)
             self._staging[relative] = staging
         return self._staging[relative]
+
+    def output_file(self, relative: str) -> Path:
+        """A staging path for a single file the stage owns at the object folder's top (``report.json``);
+        renamed into place at commit, with the folders, before the layer."""
+        if relative not in getattr(self._module, "OUTPUT_FILES", ()):
+            raise StageError(f"stage {self.stage_name} does not own {relative!r} (OUTPUT_FILES)")
+        staged = self.folder.path / f".staging-file-{relative.replace('/', '-')}-{os.getpid()}"
+        self._staged_files[relative] = staged
+        return staged
 
     def asset_path(self, staged_file: Path) -> str:
         """Layer-relative asset path (``./data/<stage>/x.npy``) of a file written in a staging folder."""
@@ -274,6 +286,9 @@ def _commit(ctx: StageContext, module, digest: str, record: dict, meters_per_uni
             trash.append(old)
         final.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, final)
+    for relative, staged in ctx._staged_files.items():
+        if staged.exists():
+            os.replace(staged, ctx.folder.path / relative)
     ctx.layer.customLayerData = {"svbrdf": record}
     ctx.layer.documentation = f"svbrdf-pipeline stage '{module.NAME}' (version {getattr(module, 'VERSION', 1)})"
     write_layer_atomically(ctx.layer, ctx.folder.layer(module.NAME))
@@ -308,7 +323,7 @@ def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False,
     records = [folder.layer_record(s) or {} for s in upstream]
     _remove_stale_staging(folder, module)
     stage, new_layer = _input_stage(folder, upstream, meters_per_unit, up_axis)
-    ctx = StageContext(folder, name, stage, new_layer, output_dirs(module))
+    ctx = StageContext(folder, name, stage, new_layer, output_dirs(module), module)
     try:
         if hasattr(module, "applies") and not module.applies(ctx, config):
             return {"stage": name, "status": "not applicable", "seconds": 0.0, "figures": {}}
@@ -331,6 +346,8 @@ def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False,
     finally:
         for staging in ctx._staging.values():
             shutil.rmtree(staging, ignore_errors=True)
+        for staged in ctx._staged_files.values():
+            staged.unlink(missing_ok=True)
 
 
 def _remove_stale_staging(folder: ObjectFolder, module) -> None:
@@ -338,6 +355,9 @@ def _remove_stale_staging(folder: ObjectFolder, module) -> None:
     for relative in output_dirs(module):
         for stale in folder.path.glob(f".staging-{relative.replace('/', '-')}-*"):
             shutil.rmtree(stale, ignore_errors=True)
+    for relative in getattr(module, "OUTPUT_FILES", ()):
+        for stale in folder.path.glob(f".staging-file-{relative.replace('/', '-')}-*"):
+            stale.unlink(missing_ok=True)
     for stale in folder.path.glob(f".{module.NAME}.*.tmp.usda"):
         stale.unlink(missing_ok=True)
 

@@ -55,7 +55,7 @@ class Clustering:
     """[(clusters, rms on the subset)] after each accepted split (starts with (1, rms_single))."""
 
 
-def split_brdf(params, offsets, u, v, r, members, tau: float = 1.0,
+def split_brdf(params, offsets, u, v, r, members, tau: float = 0.5,
                intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT):
     """Eq. 4: two BRDFs ``f +- tau sqrt(lambda_max) e_max`` from the split covariance.
 
@@ -155,7 +155,7 @@ def _global_recluster(state, params, assign):
     return params, assign, err
 
 
-def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, tau: float = 1.0,
+def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, tau: float = 0.5,
                        epsilon: float = 0.01, max_global_iterations: int = 10,
                        max_local_iterations: int = 8, split_margin: float = 0.02,
                        max_clusters: int = 32, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT,

@@ -39,7 +39,7 @@ class MaterialFitConfig:
     lobes: int | str = 1
     """Lafortune lobes per BRDF, or "auto": a cluster gets a second lobe when that lowers its
     error by more than ``lobe_margin`` (relative)."""
-    tau: float = 1.0
+    tau: float = 0.5
     """Eq. 4 split scale, in units of the per-lumitexel parameter spread."""
     epsilon: float = 0.01
     """Global reclustering stops when fewer than this fraction of lumitexels change cluster."""

@@ -134,3 +134,73 @@ def random_params(rng: np.random.Generator, clusters: int, bases: int, lobes: in
     exponent = rng.uniform(5.0, 40.0, (clusters, bases, lobes, 1)) * np.ones(3)
     params = lafortune.join_params(rho_d, cxy, cz, exponent)
     return params.astype(np.float32).astype(np.float64)
+
+
+# --------------------------------------------------------------------------- a known SVBRDF sphere
+#: Region boundaries of the analytic SVBRDF in st (texel boundaries of the textures below).
+S_SPLIT, T_SPLIT = 0.5, 0.66
+INDEX_SIZE = (50, 80)  # (h, w): s = 0.5 -> column 40, t = 0.66 -> row 17 exactly
+EMPTY = 65535
+
+
+def known_cluster(st: np.ndarray) -> np.ndarray:
+    """Cluster of the analytic SVBRDF ``(n,)``: 2 above ``t = T_SPLIT``, else 0 / 1 by ``s``."""
+    return np.where(st[:, 1] > T_SPLIT, 2, np.where(st[:, 0] < S_SPLIT, 0, 1))
+
+
+def known_weights(st: np.ndarray) -> np.ndarray:
+    """Basis weights ``(n, 2)``, linear in st (so bilinear reconstruction is exact)."""
+    return np.stack([0.2 + 0.6 * st[:, 0], 0.3 + 0.5 * st[:, 1]], axis=1)
+
+
+def rasterise_known(shape=INDEX_SIZE, gutter: int = 2):
+    """Index and weight textures of the analytic SVBRDF over the atlas ``[0.1, 0.9]^2``.
+
+    Weight texture c holds the weights on cluster c's texels dilated by ``gutter`` texels (so a
+    bilinear lookup inside the cluster only reads valid texels) and zero elsewhere.
+    """
+    from scipy.ndimage import binary_dilation
+
+    from pipeline.conventions import texel_to_st
+
+    h, w = shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    st = texel_to_st(cols.ravel(), rows.ravel(), w, h)
+    inside = ((st >= 0.1) & (st <= 0.9)).all(axis=1).reshape(h, w)
+    cluster = known_cluster(st).reshape(h, w)
+    index = np.where(inside, cluster, EMPTY).astype(np.uint16)
+    weights = []
+    for c in range(3):
+        region = binary_dilation(index == c, iterations=gutter)
+        weights.append(np.where(region[..., None], known_weights(st).reshape(h, w, 2), 0.0).astype(np.float32))
+    return index, weights
+
+
+def sphere_asset(folder: Path, interpolation: str = "faceVarying", transform=None, lobes: int = 2,
+                 seed: int = 0, nlat: int = 20, nlon: int = 32):
+    """The known-SVBRDF UV sphere written as an asset.
+
+    Returns
+    -------
+    path : the USD file.
+    local : dict with ``points (nv, 3)``, ``faces (nf, 3)``, ``normals (nv, 3)`` and
+        ``corner_st (nf, 3, 2)`` of the written mesh (local space), ``params (3, 2, 3, P)``.
+    """
+    points, faces, grid_st, corners = uv_sphere(nlat, nlon)
+    flat_st = grid_st.reshape(-1, 2)
+    if interpolation == "faceVarying":  # unique points, indexed per-corner st
+        st_values, st_indices = flat_st, corners.ravel()
+    else:  # seam and poles duplicated: one st per vertex
+        theta = np.linspace(0.0, np.pi, nlat + 1)
+        phi = np.linspace(0.0, 2.0 * np.pi, nlon + 1)
+        tt, pp = np.meshgrid(theta, phi, indexing="ij")
+        points = np.stack([np.sin(tt) * np.cos(pp), np.sin(tt) * np.sin(pp), np.cos(tt)], -1).reshape(-1, 3)
+        faces, st_values, st_indices = corners.astype(np.int32), flat_st, None
+    normals = points / np.linalg.norm(points, axis=1, keepdims=True)
+    index, weights = rasterise_known()
+    params = random_params(np.random.default_rng(seed), 3, 2, lobes)
+    path = write_asset(folder, points, faces, normals, st_values, st_indices, interpolation,
+                       index, EMPTY, weights, params, transform)
+    local = {"points": points.astype(np.float32).astype(np.float64), "faces": faces,
+             "normals": normals, "corner_st": flat_st[corners], "params": params}
+    return path, local

@@ -1,0 +1,94 @@
+"""Material fitting (seed sections 5-7): Lafortune clusters, projection onto basis BRDFs, PFA.
+
+Reads the lumitexel arrays, calls :func:`pipeline.brdf.materials.fit_materials` (the numeric
+core: no USD there) and writes
+
+- ``data/fit/cluster.npy`` (L,) int32, ``weights.npy`` (L, B) float32, ``basis_params.npy``
+  (C, B, 3, P) float32, ``cluster_params.npy`` (C, 3, P) float32 — the layout of
+  :mod:`pipeline.brdf.lafortune` (P = 1 + 3K per channel: rho_d, then cxy, cz, n per lobe);
+- the key figures (the seed's Table 1 columns) on ``/<name>/Pipeline/Fit``;
+- ``OUT/<name>/report.json`` with ``lumitexels``, ``samples_per_lumitexel``, ``clusters``,
+  ``basis``, ``rms_single``, ``rms_clusters``, ``rms_projected``, ``rms_pfa``, ``timings``
+  and the fitted parameters.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from pxr import Sdf
+
+from .. import usdio
+from ..brdf.materials import MaterialFitConfig, fit_materials
+from ..progress import log, progress
+
+NAME = "fit"
+VERSION = 1
+OUTPUT_FILES = ("report.json",)
+
+#: The stage's options are the numeric core's, one to one (``svbrdf fit OBJ --materials 3``).
+Config = MaterialFitConfig
+
+
+class _StepProgress:
+    """Adapts fit_materials' ``progress(step, fraction)`` to one progress bar per step."""
+
+    def __init__(self):
+        self.step, self.bar, self.done = None, None, 0
+
+    def __call__(self, step: str, fraction: float) -> None:
+        if step != self.step:
+            self.close()
+            self.step, self.bar, self.done = step, progress(100, f"fit: {step}"), 0
+        target = int(round(100 * min(max(fraction, 0.0), 1.0)))
+        if target > self.done:
+            self.bar.update(target - self.done)
+            self.done = target
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.update(100 - self.done)
+            self.bar.close()
+
+
+def run(ctx, config: MaterialFitConfig) -> dict:
+    arrays = usdio.read_arrays(ctx.stage, usdio.pipeline_path(ctx.name, "lumitexels"))
+    offsets = np.asarray(arrays["offsets"])
+    counts = np.diff(offsets)
+    reporter = _StepProgress()
+    try:
+        fit = fit_materials(offsets, arrays["u"], arrays["v"], arrays["r"], np.asarray(arrays["texel"]),
+                            config, progress=reporter)
+    finally:
+        reporter.close()
+    out = ctx.output_dir()
+    files = {}
+    for key, value, dtype in (("cluster", fit.cluster, np.int32), ("weights", fit.weights, np.float32),
+                              ("basis_params", fit.basis_params, np.float32),
+                              ("cluster_params", fit.cluster_params, np.float32),
+                              ("basis_count", fit.basis_count, np.int32)):
+        path = out / f"{key}.npy"
+        np.save(path, np.ascontiguousarray(value, dtype=dtype))
+        files[key] = ctx.asset_path(path)
+    prim = ctx.pipeline_prim()
+    usdio.set_data_paths(prim, files)
+    prim.CreateAttribute("svbrdf:lobeCount", Sdf.ValueTypeNames.Int).Set(int(fit.lobe_count))
+    prim.CreateAttribute("svbrdf:clusterCount", Sdf.ValueTypeNames.Int).Set(int(fit.basis_params.shape[0]))
+    prim.CreateAttribute("svbrdf:basisCount", Sdf.ValueTypeNames.Int).Set(int(fit.basis_params.shape[1]))
+    figures = {
+        "lumitexels": int(len(counts)),
+        "samples_per_lumitexel": float(counts.mean()) if len(counts) else 0.0,
+        "clusters": int(fit.basis_params.shape[0]),
+        "basis": int(fit.basis_params.shape[1]),
+        "lobes": int(fit.lobe_count),
+        "rms_single": float(fit.rms_single),
+        "rms_clusters": float(fit.rms_clusters),
+        "rms_projected": float(fit.rms_projected),
+        "rms_pfa": float(fit.rms_pfa),
+    }
+    usdio.set_figures(prim, figures)
+    report = {**fit.to_dict(), **figures, "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}
+    ctx.output_file("report.json").write_text(json.dumps(report, indent=1, sort_keys=True))
+    log.info("fit: %d clusters, 1-RMS %.4g  C-RMS %.4g  P-RMS %.4g  F-RMS %.4g", figures["clusters"],
+             fit.rms_single, fit.rms_clusters, fit.rms_projected, fit.rms_pfa)
+    return figures

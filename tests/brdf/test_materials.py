@@ -1,0 +1,74 @@
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.brdf import materials as mt
+from pipeline.brdf import synthetic as sy
+
+
+@pytest.fixture(scope="module")
+def data():
+    return sy.make_lumitexels(3, width=70, height=70, empty_fraction=0.01, seed=3)
+
+
+@pytest.fixture(scope="module")
+def fit(data):
+    cfg = mt.MaterialFitConfig(materials=3, subset_size=2000, refit_size=4000, pfa_subset=500,
+                               pfa_iterations=15)
+    steps = []
+    res = mt.fit_materials(data.offsets, data.u, data.v, data.r, data.texel, cfg,
+                           progress=lambda s, f: steps.append(s))
+    res.steps = steps
+    return res
+
+
+def test_shapes_and_weights(fit, data):
+    n_lum = len(data.offsets) - 1
+    c = fit.cluster_params.shape[0]
+    assert fit.cluster.shape == (n_lum,) and fit.cluster.dtype == np.int32
+    assert fit.basis_params.shape[:2] == (c, 6) and fit.basis_params.dtype == np.float32
+    assert fit.weights.shape == (n_lum, 6) and np.all(fit.weights >= 0)
+    for k in range(c):  # unused basis slots are zero and carry zero weight
+        m = fit.basis_count[k]
+        assert np.all(fit.basis_params[k, m:] == 0)
+        assert np.all(fit.weights[fit.cluster == k, m:] == 0)
+    empty = np.diff(data.offsets) == 0
+    assert empty.any() and np.all(fit.weights[empty, 0] == 1)
+    assert "select" in fit.steps and "pfa" in fit.steps
+    json.dumps(fit.to_dict())
+
+
+def test_rms_decreases(fit):
+    assert fit.rms_single > fit.rms_clusters > fit.rms_projected >= fit.rms_pfa
+    assert fit.rms_by_cluster_count[0][0] == 1 and len(fit.rms_by_cluster_count) == 5
+
+
+def test_materials_are_separated_and_albedo_recovered(fit, data):
+    for m in range(3):
+        dom = [k for k in range(len(fit.cluster_params))
+               if np.bincount(data.material[fit.cluster == k], minlength=3).argmax() == m]
+        assert np.isin(fit.cluster[data.material == m], dom).mean() >= 0.95
+    # diffuse albedo of each lumitexel from its weighted basis vs truth
+    rho = np.einsum("lb,lbc->lc", fit.weights, fit.basis_params[fit.cluster][..., 0])
+    has = np.diff(data.offsets) > 0
+    rel = np.abs(rho[has] - data.params[has, :, 0]) / data.params[has, :, 0]
+    assert np.median(rel) < 0.05
+
+
+def test_deterministic(data):
+    cfg = mt.MaterialFitConfig(materials=2, subset_size=800, refit_size=1000, pfa_iterations=5,
+                               pfa_subset=200, basis_size=4)
+    a = mt.fit_materials(data.offsets, data.u, data.v, data.r, data.texel, cfg)
+    b = mt.fit_materials(data.offsets, data.u, data.v, data.r, data.texel, cfg)
+    np.testing.assert_array_equal(a.cluster, b.cluster)
+    np.testing.assert_array_equal(a.weights, b.weights)
+
+
+def test_auto_lobes_and_tiny_input():
+    d = sy.make_lumitexels(1, width=10, height=10, seed=7)
+    cfg = mt.MaterialFitConfig(lobes="auto", subset_size=100, pfa_iterations=5)
+    res = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, cfg)
+    assert res.lobe_count in (1, 2)
+    assert res.basis_params.shape[-1] == 1 + 3 * res.lobe_count
+    assert res.rms_projected <= res.rms_clusters * 1.001

@@ -1,0 +1,67 @@
+import numpy as np
+from scipy.optimize import nnls
+
+from pipeline.brdf import fitting as ft
+from pipeline.brdf import projection as pj
+from pipeline.brdf import synthetic as sy
+
+
+def test_batched_nnls_matches_scipy():
+    rng = np.random.default_rng(0)
+    for m in (1, 3, 5, 8):
+        a = rng.normal(size=(200, 24, m))
+        b = rng.normal(size=(200, 24))
+        b[::3] = np.einsum("nrm,nm->nr", a[::3], rng.uniform(0, 1, (len(a[::3]), m)))  # interior
+        x = pj.nnls_batch(a, b)
+        ref = np.stack([nnls(ai, bi)[0] for ai, bi in zip(a, b)])
+        assert np.all(x >= 0)
+        np.testing.assert_allclose(x, ref, atol=1e-7)
+
+
+def test_batched_nnls_nonnegative_data():
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0, 1, (300, 16, 6))
+    b = rng.uniform(0, 1, (300, 16))
+    ref = np.stack([nnls(ai, bi)[0] for ai, bi in zip(a, b)])
+    np.testing.assert_allclose(pj.nnls_batch(a, b), ref, atol=1e-7)
+
+
+def test_projection_recovers_mixture_weights():
+    d = sy.make_lumitexels(2, width=20, height=20, noise=0.0, seed=3)
+    basis = np.stack([sy.MATERIAL_LIBRARY["red plastic"], sy.MATERIAL_LIBRARY["blue matte"]])
+    rng = np.random.default_rng(0)
+    w_true = rng.uniform(0, 1, (400, 2))
+    w_true[::4, 1] = 0.0
+    per_lum = np.einsum("lj,jcp->lcp", w_true, np.zeros_like(basis))  # shape only
+    r = np.zeros_like(d.r)
+    for j in range(2):  # rendering the mixture: linear in the weights
+        rj = sy.render_lumitexels(np.broadcast_to(basis[j], per_lum.shape), d.offsets, d.u, d.v)
+        r += rj * np.repeat(w_true[:, j], np.diff(d.offsets))[:, None]
+    w = pj.project(basis[None], np.array([2]), np.zeros(400, np.int32), d.offsets, d.u, d.v, r)
+    np.testing.assert_allclose(w, w_true, atol=2e-4)
+
+
+def test_build_bases_order_and_adjacency():
+    params = np.stack([sy.MATERIAL_LIBRARY[n] for n in ("red plastic", "gold", "blue matte")])
+    texel = np.array([[x, y] for y in range(4) for x in range(6)], np.int32)
+    cluster = np.where(texel[:, 0] < 2, 0, np.where(texel[:, 0] < 4, 1, 2)).astype(np.int32)
+    adj = pj.cluster_adjacency(cluster, texel, 3)
+    np.testing.assert_array_equal(adj, [[0, 4, 0], [4, 0, 4], [0, 4, 0]])
+    basis, nb = pj.build_bases(params, cluster, texel, basis_size=4)
+    assert basis.shape == (3, 4, 3, 4) and np.all(nb == 4)
+    np.testing.assert_array_equal(basis[0, 0], params[0])
+    np.testing.assert_allclose(basis[0, 1, :, 0], params[0, :, 0] * 1.2)
+    np.testing.assert_array_equal(basis[0, 3], params[1])  # the spatial neighbour
+
+
+def test_pfa_does_not_increase_error():
+    d = sy.make_lumitexels(1, width=20, height=20, variation=0.2, seed=4)
+    truth = sy.MATERIAL_LIBRARY["red plastic"]
+    base = truth.copy()
+    base[:, 3] *= 1.3  # a wrong basis leaves room for refinement
+    basis = np.stack([base, base * [1.2, 1, 1, 1.2]])
+    members = np.arange(400)
+    w = pj.project(basis[None], np.array([2]), np.zeros(400, np.int32), d.offsets, d.u, d.v, d.r)
+    before, _, _ = ft.combo_objective(basis, w, d.offsets, d.u, d.v, d.r)
+    refined, after = pj.refine_basis(basis, d.offsets, d.u, d.v, d.r, members, iterations=20)
+    assert after < 0.9 * before

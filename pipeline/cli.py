@@ -122,7 +122,7 @@ def _inspect(args) -> int:
             continue
         figures = record.get("figures", {})
         text = ", ".join(f"{k}={_short(v)}" for k, v in sorted(figures.items()))
-        print(f"  {name:<11} done ({record.get('seconds', 0):.1f} s)  {text}")
+        print(f"  {name:<11} done  {text}")
     if args.json:
         print(json.dumps({name: folder.layer_record(name) for name in STAGE_ORDER}, indent=1, default=str))
     return 0

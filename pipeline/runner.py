@@ -339,7 +339,7 @@ def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False,
         seconds = time.perf_counter() - start
         record = {"stage": name, "digest": digest, "version": getattr(module, "VERSION", 1),
                   "config": json.dumps(config_to_dict(config), sort_keys=True),
-                  "figures": _plain_figures(figures), "seconds": round(seconds, 3)}
+                  "figures": _plain_figures(figures)}  # no timings: same input, same bytes
         _commit(ctx, module, digest, record, meters_per_unit, up_axis)
         log.info("%s: done in %.1f s", name, seconds)
         return {"stage": name, "status": "ran", "seconds": seconds, "figures": figures}

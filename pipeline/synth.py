@@ -16,7 +16,7 @@ Everything is deterministic for a given :class:`SynthConfig` (seeded numpy gener
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np

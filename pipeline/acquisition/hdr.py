@@ -53,8 +53,9 @@ def hat_weight(codes: np.ndarray, low: float, high: float) -> np.ndarray:
     if not np.isfinite(high):
         return (codes > low).astype(np.float32)
     half = 0.5 * (high - low)
-    w = 1.0 - np.abs(codes - (low + half)) / half
-    return np.clip(w, 0.0, 1.0).astype(np.float32)
+    w = np.clip(1.0 - np.abs(codes - (low + half)) / half, 0.0, 1.0)
+    w[(codes <= low) | (codes >= high)] = 0.0  # exactly zero, whatever the rounding
+    return w.astype(np.float32)
 
 
 # --------------------------------------------------------------------------- response curves

@@ -24,10 +24,25 @@ Covariance used for the split
 Number of clusters
     With ``materials`` = |M| given, stop at ``2 |M| - 1`` clusters (the seed's rule: more
     clusters than materials absorb the smooth variation within a material). Automatic (None):
-    a split "separates a material" when it lowers the subset's total error by at least
-    ``split_margin`` (default 2 %) of the total error of the single average BRDF. The first
-    split that does not fixes |M| to the current cluster count, after which splitting goes on
-    to the same ``2 |M| - 1`` (capped at ``max_clusters``).
+    splitting goes on while splits pay off (below), at most ``max_clusters``.
+
+Which cluster to split
+    Eq. 3's total error, divided by the cluster's mean signal energy ``r^T M r`` per
+    lumitexel. With absolute errors a glossy material (highlights 10x brighter than any
+    diffuse colour, 1 % noise on them) always has the largest error and is split over and over
+    while two diffuse materials of different colour stay merged; in signal units the merged
+    pair is the worst cluster, as it should be.
+
+Splits that do not pay off
+    With noise proportional to the signal, a glossy cluster has the largest total error even
+    when its BRDF is exact; splitting it only fits noise. So a split is kept only when the
+    two locally refitted children lower the error of the cluster's lumitexels by at least
+    ``split_margin`` (2 %) - relative to the cluster's own total error when |M| is given. In
+    automatic mode (the automatic |M| rule) the gain, in units of the cluster's signal energy,
+    must be at least 2 % of the single average BRDF's total error in units of the mean signal
+    energy of all lumitexels: a split must remove a noticeable part of the initial relative
+    error to count as a new material.
+    A cluster whose split is refused is not tried again; the next-largest is split instead.
 """
 from __future__ import annotations
 
@@ -95,9 +110,11 @@ class _State:
         self.data, self.sel, self.lobes, self.cfg = data, sel, lobes, cfg
         self.counts = (data[0][sel + 1] - data[0][sel]).astype(np.float64)
 
-    def errors(self, params):
+    def errors(self, params, local=None):
+        """(n, C) eq. 1 errors of the subset (or of its lumitexels ``local``)."""
         offsets, u, v, r = self.data
-        return ft.lumitexel_errors(params, offsets, u, v, r, self.sel, self.cfg["intensity_weight"])
+        sel = self.sel if local is None else self.sel[local]
+        return ft.lumitexel_errors(params, offsets, u, v, r, sel, self.cfg["intensity_weight"])
 
     def fit(self, members_local, init, maxeval=None):
         offsets, u, v, r = self.data
@@ -187,25 +204,29 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
     err = state.errors(params)
     history = [(1, state.rms(params, assign))]
     reference = state.total_error(err, assign)  # automatic |M|: margins relative to 1 BRDF
+    # signal energy r^T M r per lumitexel (the error of the zero BRDF): scale of each cluster
+    signal = state.errors(np.zeros_like(single)[None])[:, 0].astype(np.float64)
+    signal_all = max(float(signal.mean()), 1e-30)
     target = None if materials is None else max(2 * int(materials) - 1, 1)
     limit = target if target is not None else max_clusters
-    unsplittable: set = set()
+    unsplittable: set = set()  # clusters whose split did not pay off (noise-limited)
     while params.shape[0] < limit:
-        totals = np.bincount(assign, weights=err[np.arange(len(assign)), assign],
-                             minlength=params.shape[0])
-        order = [k for k in np.argsort(-totals, kind="stable") if int(k) not in unsplittable
+        n_c = params.shape[0]
+        totals = np.bincount(assign, weights=err[np.arange(len(assign)), assign], minlength=n_c)
+        scale = np.maximum(np.bincount(assign, signal, n_c) / np.maximum(np.bincount(assign, None, n_c), 1),
+                           1e-30)
+        order = [k for k in np.argsort(-totals / scale, kind="stable") if int(k) not in unsplittable
                  and np.count_nonzero(assign == k) >= 4]
         if not order:
             break
-        k = int(order[0])
-        before = state.total_error(err, assign)
+        k = int(order[0])  # eq. 3: the largest total error, in units of the cluster's signal
         members = np.flatnonzero(assign == k)
         p1, p2 = split_brdf(params[k], offsets, u, v, r, sel[members], tau, intensity_weight)
         children = np.stack([p1, p2])
         side = None
         for _ in range(max_local_iterations):  # local recluster-fit of the two children
-            e = state.errors(children)  # over the whole subset; only members are used
-            new_side = _distribute(e[members, 0], e[members, 1])
+            e = state.errors(children, members)
+            new_side = _distribute(e[:, 0], e[:, 1])
             if side is not None and np.array_equal(new_side, side):
                 break
             side = new_side
@@ -216,23 +237,24 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
         if side is None or side.sum() in (0, len(side)):
             unsplittable.add(k)
             continue
+        e = state.errors(children, members)
+        gain = totals[k] - float(e[np.arange(len(members)), side].sum())
+        if target is None:  # automatic |M|: in signal units, against the single-BRDF error
+            pays = gain / scale[k] >= split_margin * reference / signal_all
+        else:
+            pays = gain >= split_margin * totals[k]
+        if not pays:  # a split that only fits noise: try the next cluster
+            unsplittable.add(k)
+            continue
         trial_params = np.concatenate([params, children[1:2]], axis=0)
         trial_params[k] = children[0]
         trial_assign = assign.copy()
         trial_assign[members[side == 1]] = params.shape[0]
         trial_params, trial_assign, trial_err = _global_recluster(state, trial_params, trial_assign)
-        after = state.total_error(trial_err, trial_assign)
         if trial_params.shape[0] <= params.shape[0]:  # the split collapsed in reclustering
             unsplittable.add(k)
             continue
-        if target is None and (before - after) < split_margin * reference:
-            # automatic |M|: this split separates no further material; |M| = current count,
-            # then the seed's rule continues to 2|M| - 1 clusters (this split is the next one)
-            target = limit = min(2 * params.shape[0] - 1, max_clusters)
-            if params.shape[0] >= limit:
-                break
         params, assign, err = trial_params, trial_assign, trial_err
-        unsplittable.clear()  # memberships changed: every cluster may be splittable again
         history.append((params.shape[0], state.rms(params, assign)))
         if progress is not None:
             progress(min(params.shape[0] / limit, 1.0))

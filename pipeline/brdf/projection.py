@@ -111,7 +111,8 @@ def nnls_normal(ata, atb, m, x, passive, z, w, a, b):
             alpha = 1.0
             for j in range(m):
                 if passive[j] and z[j] <= 0.0:
-                    al = x[j] / (x[j] - z[j])
+                    den = x[j] - z[j]
+                    al = x[j] / den if den > 0.0 else 0.0
                     if al < alpha:
                         alpha = al
             for j in range(m):

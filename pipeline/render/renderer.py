@@ -17,6 +17,11 @@ with ``u``, ``v`` the light and view directions in the local shading frame of
 Rays: k x k stratified samples inside each pixel (pixel (i, j) covers [i, i+1) x [j, j+1) in the
 COLMAP convention), averaged; the coverage mask is whether the ray through the pixel *centre*
 hits the mesh. All rays of a chunk of rows go to Embree in one call: no per-pixel Python.
+
+Shading uses the interpolated (shading) normal for the frame and the cosine; shadow rays start
+off the *geometric* face, so a light below a facet's plane is shadowed (the usual shadow
+terminator of coarse meshes, as in Mitsuba). Views below the shading horizon (silhouettes of
+interpolated normals) are shaded as the BRDF gives them, with no extra cut-off.
 """
 from __future__ import annotations
 

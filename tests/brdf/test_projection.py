@@ -63,5 +63,5 @@ def test_pfa_does_not_increase_error():
     members = np.arange(400)
     w = pj.project(basis[None], np.array([2]), np.zeros(400, np.int32), d.offsets, d.u, d.v, d.r)
     before, _, _ = ft.combo_objective(basis, w, d.offsets, d.u, d.v, d.r)
-    refined, after = pj.refine_basis(basis, d.offsets, d.u, d.v, d.r, members, iterations=20)
-    assert after < 0.9 * before
+    refined, after = pj.refine_basis(basis, d.offsets, d.u, d.v, d.r, members, iterations=60)
+    assert after < 0.5 * before

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from pipeline.brdf import lafortune
 from pipeline.imageio import write_image
@@ -134,6 +134,18 @@ def random_params(rng: np.random.Generator, clusters: int, bases: int, lobes: in
     exponent = rng.uniform(5.0, 40.0, (clusters, bases, lobes, 1)) * np.ones(3)
     params = lafortune.join_params(rho_d, cxy, cz, exponent)
     return params.astype(np.float32).astype(np.float64)
+
+
+def mesh_transform() -> np.ndarray:
+    """A non-trivial local-to-world ``(4, 4)``: 30 degrees about (1, 1, 0), scale 0.05, a shift."""
+    angle = np.radians(30.0)
+    axis = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+    matrix = np.eye(4)
+    matrix[:3, :3] = 0.05 * rotation
+    matrix[:3, 3] = [0.01, -0.02, 0.03]
+    return matrix
 
 
 # --------------------------------------------------------------------------- a known SVBRDF sphere

@@ -4,22 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from asset_writer import EMPTY, rasterise_known, sphere_asset, write_asset
+from asset_writer import EMPTY, mesh_transform, rasterise_known, sphere_asset, write_asset
 from pipeline.manifest import Camera, Light
 from pipeline.render.asset import AssetError, load_asset, lookup_bilinear, lookup_nearest, read_index_texture
 from pipeline.render.renderer import render
 from pipeline.synth import look_at
-
-
-def _transform():
-    angle = np.radians(30.0)
-    axis = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-    matrix = np.eye(4)
-    matrix[:3, :3] = 0.05 * rotation
-    matrix[:3, 3] = [0.01, -0.02, 0.03]
-    return matrix
 
 
 def test_index_texture_survives_write_and_read_exactly(tmp_path):
@@ -35,7 +24,7 @@ def test_index_texture_survives_write_and_read_exactly(tmp_path):
 
 @pytest.mark.parametrize("interpolation", ["faceVarying", "vertex"])
 def test_load_asset_reads_the_contract(tmp_path, interpolation):
-    transform = _transform()
+    transform = mesh_transform()
     path, local = sphere_asset(tmp_path, interpolation, transform)
     asset = load_asset(path)
     assert (asset.cluster_count, asset.basis_count, asset.lobe_count) == (3, 2, 2)

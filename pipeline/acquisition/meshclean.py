@@ -1,0 +1,214 @@
+"""Scanned-mesh preparation: repair (pymeshlab), optional Taubin smoothing, decimation
+(fast-simplification) and the silhouette check used to accept a decimation.
+
+Repairs, in order (each one's removed-element count is reported):
+
+1. merge duplicate vertices (exactly coincident positions: split seams of a scan export);
+2. remove duplicate faces (the same three vertices);
+3. remove zero-area faces (collinear or repeated corners: no normal, no BRDF sample);
+4. repair non-manifold edges (pymeshlab removes the fewest faces that make every edge have at
+   most two faces: the lumitexel stage's ray casting and normal interpolation assume a surface);
+5. remove small disconnected pieces (fewer than ``min_component_fraction`` of the faces:
+   floating scan debris that would occlude shots);
+6. remove unreferenced vertices.
+
+A mesh none of these touch is returned as the very same arrays, so a clean input stays
+bit-identical.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class MeshPrepError(ValueError):
+    """A mesh the preparation cannot deliver (nothing left after cleaning, bad target)."""
+
+
+@dataclass(frozen=True)
+class CleanOptions:
+    """Which repairs to run (see the module docstring)."""
+
+    merge_duplicate_vertices: bool = True
+    remove_duplicate_faces: bool = True
+    remove_zero_area_faces: bool = True
+    repair_non_manifold_edges: bool = True
+    min_component_fraction: float = 0.002
+    remove_unreferenced_vertices: bool = True
+    taubin_steps: int = 0
+    taubin_lambda: float = 0.5
+    taubin_mu: float = -0.53
+
+
+def _meshset(vertices: np.ndarray, faces: np.ndarray):
+    import pymeshlab
+
+    meshset = pymeshlab.MeshSet()
+    meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(vertices, dtype=np.float64),
+                                    face_matrix=np.asarray(faces, dtype=np.int32)))
+    return meshset
+
+
+def _counts(meshset) -> tuple[int, int]:
+    mesh = meshset.current_mesh()
+    return mesh.vertex_number(), mesh.face_number()
+
+
+def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanOptions = CleanOptions()):
+    """Repair a triangle mesh (and optionally smooth it).
+
+    Parameters
+    ----------
+    vertices : (nv, 3) float64, world units.
+    faces : (nf, 3) int.
+
+    Returns
+    -------
+    vertices : (nv', 3) float64; faces : (nf', 3) int32 -- the input arrays themselves when
+        nothing changed.
+    report : dict of int, elements removed per repair (``duplicate_vertices``,
+        ``duplicate_faces``, ``zero_area_faces``, ``non_manifold_faces``, ``small_piece_faces``,
+        ``unreferenced_vertices``), ``smoothing_steps`` and ``changed`` (bool).
+
+    Raises
+    ------
+    MeshPrepError when no face survives.
+    """
+    meshset = _meshset(vertices, faces)
+    report = {}
+    steps = [
+        # Zero-area first: merging vertices later collapses more faces, counted there too.
+        ("zero_area_faces", options.remove_zero_area_faces, meshset.meshing_remove_null_faces, {}),
+        ("duplicate_vertices", options.merge_duplicate_vertices, meshset.meshing_remove_duplicate_vertices, {}),
+        ("duplicate_faces", options.remove_duplicate_faces, meshset.meshing_remove_duplicate_faces, {}),
+        ("non_manifold_faces", options.repair_non_manifold_edges, meshset.meshing_repair_non_manifold_edges, {}),
+        ("small_piece_faces", options.min_component_fraction > 0, meshset.meshing_remove_connected_component_by_face_number,
+         {"mincomponentsize": max(int(np.ceil(options.min_component_fraction * len(faces))), 1), "removeunref": False}),
+        ("unreferenced_vertices", options.remove_unreferenced_vertices, meshset.meshing_remove_unreferenced_vertices, {}),
+    ]
+    for key, enabled, action, kwargs in steps:
+        nv, nf = _counts(meshset)
+        if enabled:
+            action(**kwargs)
+        dv, df = nv - _counts(meshset)[0], nf - _counts(meshset)[1]
+        if key == "duplicate_vertices":
+            report[key] = dv
+            # Faces whose corners merged into one another have zero area.
+            report["zero_area_faces"] += df
+        else:
+            report[key] = dv if key == "unreferenced_vertices" else df
+    if options.taubin_steps > 0:
+        meshset.apply_coord_taubin_smoothing(lambda_=options.taubin_lambda, mu=options.taubin_mu,
+                                             stepsmoothnum=options.taubin_steps)
+    report["smoothing_steps"] = int(options.taubin_steps)
+    mesh = meshset.current_mesh()
+    if mesh.face_number() == 0:
+        raise MeshPrepError("no face left after cleaning")
+    out_vertices = np.asarray(mesh.vertex_matrix(), dtype=np.float64)
+    out_faces = np.asarray(mesh.face_matrix(), dtype=np.int32)
+    unchanged = (options.taubin_steps == 0 and out_vertices.shape == np.shape(vertices)
+                 and out_faces.shape == np.shape(faces) and np.array_equal(out_faces, faces)
+                 and np.array_equal(out_vertices, vertices))
+    report["changed"] = not unchanged
+    if unchanged:
+        return vertices, faces, report
+    return out_vertices, out_faces, report
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int | None = None,
+             max_error: float | None = None, aggressiveness: float = 7.0):
+    """Quadric decimation (fast-simplification) to a face count or to a geometric error.
+
+    Parameters
+    ----------
+    target_faces : wanted face count (the result may be slightly below or above).
+    max_error : alternatively, the largest distance (world units) allowed between the input's
+        vertices and the decimated surface (pymeshlab Hausdorff sampling); the coarsest mesh of
+        a bisection over face counts that meets it is returned.
+    aggressiveness : fast-simplification ``agg`` (lower: slower, better shape).
+
+    Returns
+    -------
+    vertices : (nv', 3) float64; faces : (nf', 3) int32; error : float, measured max distance.
+    """
+    import fast_simplification
+
+    if (target_faces is None) == (max_error is None):
+        raise MeshPrepError("decimate: give exactly one of target_faces or max_error")
+
+    def run(count: int):
+        v, f = fast_simplification.simplify(np.asarray(vertices, np.float64), np.asarray(faces, np.int32),
+                                            target_count=int(count), agg=aggressiveness)
+        return v, f.astype(np.int32)
+
+    if target_faces is not None:
+        if not 4 <= target_faces:
+            raise MeshPrepError(f"decimate: target_faces must be >= 4, got {target_faces}")
+        if target_faces >= len(faces):
+            return vertices, faces, 0.0
+        v, f = run(target_faces)
+        return v, f, surface_distance(vertices, faces, v, f)
+    low, high = 4, len(faces)
+    best = (vertices, faces, 0.0)
+    # Bisection on log(face count): the error grows roughly monotonically as faces go.
+    for _ in range(8):
+        count = int(round(np.sqrt(low * high)))
+        if count >= high or count <= low:
+            break
+        v, f = run(count)
+        error = surface_distance(vertices, faces, v, f)
+        if error <= max_error:
+            best, high = (v, f, error), count
+        else:
+            low = count
+    return best
+
+
+def surface_distance(vertices: np.ndarray, faces: np.ndarray, new_vertices: np.ndarray, new_faces: np.ndarray) -> float:
+    """Largest distance from the original vertices to the new surface (pymeshlab Hausdorff)."""
+    import pymeshlab
+
+    meshset = _meshset(vertices, faces)
+    meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(new_vertices, np.float64),
+                                    face_matrix=np.asarray(new_faces, np.int32)))
+    result = meshset.get_hausdorff_distance(sampledmesh=0, targetmesh=1, samplevert=True, sampleface=False)
+    return float(result["max"])
+
+
+# --------------------------------------------------------------------------- silhouettes
+def silhouette(caster, camera, scale: float = 0.25) -> np.ndarray:
+    """Coverage of a mesh seen through a camera at reduced resolution (ray through each pixel centre).
+
+    Parameters
+    ----------
+    caster : :class:`pipeline.geometry.raycast.RayCaster` of the mesh.
+    camera : :class:`pipeline.manifest.Camera`.
+    scale : resolution factor (0.25: a quarter of the width and height).
+
+    Returns
+    -------
+    (round(h scale), round(w scale)) bool.
+    """
+    from .. import conventions
+
+    width, height = max(int(round(camera.width * scale)), 1), max(int(round(camera.height * scale)), 1)
+    sx, sy = width / camera.width, height / camera.height
+    K = conventions.intrinsic_matrix(camera.fx * sx, camera.fy * sy, camera.cx * sx, camera.cy * sy)
+    pixels = conventions.pixel_centres(width, height).reshape(-1, 2)
+    origins, directions = conventions.camera_rays(pixels, K, camera.world_to_camera, camera.distortion)
+    return caster.intersect(origins, directions).hit.reshape(height, width)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean masks (1.0 when both are empty)."""
+    union = np.logical_or(a, b).sum()
+    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
+
+
+def silhouette_ious(before, after, cameras, scale: float = 0.25) -> list[float]:
+    """IoU of the silhouettes of two meshes ``(vertices, faces)`` in every camera."""
+    from ..geometry.raycast import RayCaster
+
+    first, second = RayCaster(*before), RayCaster(*after)
+    return [iou(silhouette(first, camera, scale), silhouette(second, camera, scale)) for camera in cameras]

@@ -1,0 +1,461 @@
+"""Lumitexel assembly (seed sections 4 and 4.1): every texel's samples of the BRDF, from every shot.
+
+1. **Atlas.** The mesh gets a UV atlas (xatlas charts with gutters, or the UVs it already has
+   when they are valid and do not overlap) whose uniform density gives about one texel per pixel
+   of the shot that sees each triangle best (:mod:`pipeline.geometry.atlas`). The atlas is
+   authored on the mesh as ``primvars:st`` (faceVarying, indexed; points and topology untouched).
+2. **Lumitexels.** One per texel whose centre lies on the surface; its point is exact
+   (barycentric in the triangle under the texel centre), because the asset textures are written
+   from this map. Texels no shot sees stay in the table with no samples.
+3. **Samples.** Shot by shot, every lumitexel is tested (batched Embree rays) for: facing both
+   the light and the camera (``u_z, v_z > grazing_cos`` in the shading frame), projecting inside
+   the image, visible from the camera, lit (shadow ray; directional lights too), a finite and
+   unsaturated pixel footprint. The colour is the bilinear interpolation at the exact projection
+   (COLMAP pixels, centres at +0.5) and is turned into the reflected quantity of the manifest's
+   radiometry, ``r = pixel / (exposure * intensity / d^2) = f_r(u, v) u_z`` (d = 1 for a
+   directional light).
+
+Data (``data/lumitexels/*.npy``, float32 unless noted, memory-mappable; other stages code against
+this layout): ``texel`` (L, 2) int32 (column, row; row 0 = top), ``face`` (L,) int32, ``bary``
+(L, 2) (Embree: ``p = (1-b1-b2) p0 + b1 p1 + b2 p2``), ``position`` (L, 3), ``normal`` (L, 3)
+unit interpolated, ``frame`` (L, 3, 3) rows (t, b, n) of :func:`pipeline.conventions.shading_frames`,
+``offsets`` (L+1,) int64 (lumitexel i has samples ``offsets[i]:offsets[i+1]``, sorted by
+lumitexel then shot), ``u`` (S, 3) local light direction, ``v`` (S, 3) local view direction,
+``r`` (S, 3), ``shot`` (S,) int16 shot index.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numba import njit, prange
+from pxr import Sdf, UsdGeom, Vt
+
+from .. import conventions, usdio
+from ..geometry import atlas as atlases
+from ..geometry.mesh import face_normals, interpolate, load_mesh
+from ..geometry.raycast import RayCaster
+from ..imageio import read_linear
+from ..progress import progress
+
+NAME = "lumitexels"
+VERSION = 1
+
+log = logging.getLogger("svbrdf")
+
+#: Rejection reasons, in the order a sample is tested (it is counted under the first that fails).
+REASONS = ("backfacing", "outside_image", "not_visible", "shadowed", "nonfinite", "saturated")
+#: Lookup status codes of :func:`bilinear_lookup`.
+OK, OUTSIDE, NONFINITE, SATURATED = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class Config:
+    density: float = 1.0
+    """Texels per best-view pixel (area ratio): the atlas is scaled so that the seen triangles'
+    area in texels is this times the sum of their largest projected areas in pixels."""
+
+    max_texture_size: int = 4096
+    """Cap on the texture's width and height (texels); a denser atlas is packed at this size."""
+
+    gutter: int = 4
+    """Padding in texels between xatlas charts, so the asset stage can dilate the textures."""
+
+    chart_max_boundary: float = 0.5
+    """xatlas chart boundary length limit, as a fraction of the mesh's bounding-box diagonal (0:
+    unlimited). Smaller charts are much faster to parametrise at the cost of more seams."""
+
+    reuse_uvs: bool = True
+    """Keep UVs the mesh already has (an upstream ``primvars:st`` or the mesh file's) when they
+    are finite, inside [0, 1] and do not overlap; otherwise build an xatlas atlas."""
+
+    grazing_cos: float = 0.05
+    """Grazing cut-off: a sample needs ``u_z`` and ``v_z`` (cosines to the shading normal) above
+    this. Near-grazing pixels mix surface and background and their foreshortening is extreme."""
+
+    footprint: int = 2
+    """Saturation neighbourhood of a lookup: 2 (the bilinear 2x2) or 3 (3x3 around the pixel)."""
+
+    min_samples: int = 6
+    """Lumitexels with fewer samples are counted in the figures (they stay in the table)."""
+
+    chunk: int = 1_000_000
+    """Lumitexels per batch of ray queries (bounds memory; Embree wants large batches)."""
+
+
+# --------------------------------------------------------------------------- image lookups
+@njit(parallel=True, cache=True)
+def _bilinear(image, clipped, pixels, footprint, out, status):
+    height, width = clipped.shape
+    for i in prange(pixels.shape[0]):
+        # Lattice of pixel centres: pixel (col i, row j) has its centre at (i + 0.5, j + 0.5).
+        x = pixels[i, 0] - 0.5
+        y = pixels[i, 1] - 0.5
+        if not (x >= 0.0 and y >= 0.0 and x <= width - 1 and y <= height - 1):  # also NaN
+            status[i] = OUTSIDE
+            continue
+        x0 = min(int(math.floor(x)), width - 2)
+        y0 = min(int(math.floor(y)), height - 2)
+        fx = x - x0
+        fy = y - y0
+        finite = True
+        for dy in range(2):
+            for dx in range(2):
+                for c in range(3):
+                    if not math.isfinite(image[y0 + dy, x0 + dx, c]):
+                        finite = False
+        if not finite:
+            status[i] = NONFINITE
+            continue
+        saturated = False
+        if footprint == 3:
+            cx, cy = int(math.floor(pixels[i, 0])), int(math.floor(pixels[i, 1]))
+            for yy in range(max(cy - 1, 0), min(cy + 2, height)):
+                for xx in range(max(cx - 1, 0), min(cx + 2, width)):
+                    saturated = saturated or clipped[yy, xx]
+        else:
+            saturated = (clipped[y0, x0] or clipped[y0, x0 + 1] or clipped[y0 + 1, x0]
+                         or clipped[y0 + 1, x0 + 1])
+        if saturated:
+            status[i] = SATURATED
+            continue
+        status[i] = OK
+        for c in range(3):
+            top = (1.0 - fx) * image[y0, x0, c] + fx * image[y0, x0 + 1, c]
+            bottom = (1.0 - fx) * image[y0 + 1, x0, c] + fx * image[y0 + 1, x0 + 1, c]
+            out[i, c] = (1.0 - fy) * top + fy * bottom
+
+
+def bilinear_lookup(image: np.ndarray, clipped: np.ndarray, pixels: np.ndarray, footprint: int = 2):
+    """Bilinear colour at exact pixel coordinates, with the footprint's validity.
+
+    Parameters
+    ----------
+    image : (h, w, 3) float32, linear (from :func:`pipeline.imageio.read_linear`); h, w >= 2.
+    clipped : (h, w) bool, saturated pixels.
+    pixels : (n, 2) float, ``(u, v)`` in the COLMAP convention (pixel centres at +0.5; at a
+        centre the lookup returns that pixel's value exactly).
+    footprint : 2 (the bilinear 2x2 must be unsaturated) or 3 (the 3x3 around the pixel).
+
+    Returns
+    -------
+    values : (n, 3) float64, valid where ``status == OK``.
+    status : (n,) int8: OK, OUTSIDE (the 2x2 leaves the image, or NaN), NONFINITE (a NaN or inf
+        in the 2x2), SATURATED.
+    """
+    if footprint not in (2, 3):
+        raise ValueError(f"footprint must be 2 or 3, got {footprint}")
+    pixels = np.ascontiguousarray(pixels, dtype=np.float64)
+    values = np.zeros((len(pixels), 3))
+    status = np.zeros(len(pixels), dtype=np.int8)
+    _bilinear(np.ascontiguousarray(image, dtype=np.float32), np.ascontiguousarray(clipped, dtype=np.bool_),
+              pixels, int(footprint), values, status)
+    return values, status
+
+
+# --------------------------------------------------------------------------- samples of one shot
+@dataclass
+class Surface:
+    """The lumitexels' surface points, as the sampling needs them.
+
+    Attributes
+    ----------
+    position : (L, 3) float64, world coordinates.
+    normal : (L, 3) float64, unit interpolated (shading) normals.
+    geometric : (L, 3) float64, unit face normals (ray origins are offset along these).
+    """
+
+    position: np.ndarray
+    normal: np.ndarray
+    geometric: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.position)
+
+
+@dataclass
+class ShotSamples:
+    """Accepted samples of one shot and the rejection counts.
+
+    Attributes
+    ----------
+    lumitexel : (m,) int64, ascending.
+    u, v : (m, 3) float32, local light and view directions.
+    r : (m, 3) float32, ``pixel / (exposure * intensity * falloff)``.
+    rejected : dict reason -> int, for :data:`REASONS`.
+    """
+
+    lumitexel: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    r: np.ndarray
+    rejected: dict
+
+
+def reflected(pixel: np.ndarray, exposure: float, intensity: np.ndarray, falloff: np.ndarray) -> np.ndarray:
+    """The manifest's radiometry inverted: ``r = pixel / (exposure * intensity * falloff) = f_r u_z``.
+
+    Parameters
+    ----------
+    pixel : (n, 3) linear pixel values.
+    exposure : the shot's exposure.
+    intensity : (3,) radiant intensity (point light) or irradiance (directional light).
+    falloff : (n,) ``1 / d^2`` (point light) or 1 (directional), from
+        :func:`pipeline.conventions.incident_light`.
+
+    Returns
+    -------
+    r : (n, 3) float64.
+    """
+    scale = exposure * np.asarray(intensity, dtype=np.float64)[None, :] * np.asarray(falloff)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.asarray(pixel, dtype=np.float64) / scale
+
+
+def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, caster: RayCaster,
+                grazing_cos: float = 0.05, footprint: int = 2, chunk: int = 1_000_000) -> ShotSamples:
+    """The samples one shot gives every lumitexel (seed section 4).
+
+    Parameters
+    ----------
+    surface : the lumitexels' points and normals.
+    shot : ``pipeline.manifest.Shot`` (camera, light, exposure).
+    image, clipped : from :func:`pipeline.imageio.read_linear`.
+    caster : ray caster of the mesh.
+    grazing_cos, footprint, chunk : see :class:`Config`.
+
+    Returns
+    -------
+    ShotSamples
+    """
+    camera, light = shot.camera, shot.light
+    eye = camera.centre
+    K = camera.K
+    rejected = dict.fromkeys(REASONS, 0)
+    kept = []
+    for start in range(0, len(surface), chunk):
+        stop = min(start + chunk, len(surface))
+        points = surface.position[start:stop]
+        frames = conventions.shading_frames(surface.normal[start:stop])
+        to_eye = eye[None, :] - points
+        to_eye /= np.linalg.norm(to_eye, axis=1, keepdims=True)
+        view = conventions.to_local(to_eye, frames)
+        if light.kind == "point":
+            to_light, falloff, distance = conventions.incident_light(points, light_position=light.position)
+        else:
+            to_light, falloff, distance = conventions.incident_light(points, light_direction=light.direction)
+        incoming = conventions.to_local(to_light, frames)
+
+        index = np.flatnonzero((incoming[:, 2] > grazing_cos) & (view[:, 2] > grazing_cos))
+        rejected["backfacing"] += (stop - start) - len(index)
+
+        pixels, depth = conventions.project(points[index], K, camera.world_to_camera, camera.distortion)
+        pixels[depth <= 0] = np.nan
+        values, status = bilinear_lookup(image, clipped, pixels, footprint)
+        keep = status != OUTSIDE
+        rejected["outside_image"] += int((~keep).sum())
+        index, values, status = index[keep], values[keep], status[keep]
+
+        geometric = surface.geometric[start:stop]
+        keep = caster.visible_from(points[index], eye, geometric[index])
+        rejected["not_visible"] += int((~keep).sum())
+        index, values, status = index[keep], values[keep], status[keep]
+
+        keep = caster.lit_by(points[index], to_light[index], distance[index], geometric[index])
+        rejected["shadowed"] += int((~keep).sum())
+        index, values, status = index[keep], values[keep], status[keep]
+
+        rejected["nonfinite"] += int((status == NONFINITE).sum())
+        rejected["saturated"] += int((status == SATURATED).sum())
+        keep = status == OK
+        index, values = index[keep], values[keep]
+        r = reflected(values, shot.exposure, light.intensity, falloff[index])
+        finite = np.isfinite(r).all(axis=1)  # e.g. a zero-intensity channel
+        rejected["nonfinite"] += int((~finite).sum())
+        index, r = index[finite], r[finite]
+        kept.append((start + index, incoming[index].astype(np.float32), view[index].astype(np.float32),
+                     r.astype(np.float32)))
+    lumitexel, u, v, r = (np.concatenate(parts) for parts in zip(*kept)) if kept else (
+        np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32))
+    return ShotSamples(lumitexel.astype(np.int64), u, v, r, rejected)
+
+
+# --------------------------------------------------------------------------- the atlas of the stage
+def existing_uvs(ctx, faces: np.ndarray):
+    """UVs the object already has: an upstream ``primvars:st``, else the mesh file's per-vertex UVs.
+
+    Returns
+    -------
+    (uv (k, 2), corner_index (nf, 3)) or None.
+    """
+    st = usdio.read_st(ctx.stage)
+    if st is not None:
+        return st
+    capture = ctx.stage.GetPrimAtPath(usdio.pipeline_path(ctx.name, "capture"))
+    attr = capture.GetAttribute("svbrdf:meshFile") if capture else None
+    if not attr or not attr.Get():
+        return None
+    path = Path(attr.Get().path)
+    if not path.is_file():
+        return None
+    original = load_mesh(path)
+    # Only when the stage's mesh is still the file's (a mesh-prep stage may have remeshed it).
+    if original.uvs is None or not np.array_equal(original.faces, faces):
+        return None
+    return original.uvs, original.faces
+
+
+def choose_atlas(ctx, config: Config, mesh, best_area: np.ndarray):
+    """The atlas and its lumitexels: reused UVs when valid and non-overlapping, else xatlas.
+
+    Returns
+    -------
+    atlas : :class:`pipeline.geometry.atlas.Atlas`
+    texels : :class:`pipeline.geometry.atlas.TexelMap`
+    tpu : float, the wanted texels per world unit.
+    """
+    tpu = atlases.texels_per_unit(mesh.vertices, mesh.faces, best_area, config.density)
+    if config.reuse_uvs:
+        found = existing_uvs(ctx, mesh.faces)
+        if found is not None:
+            uv, corners = found
+            problem = atlases.uv_problem(uv, corners)
+            if problem is None:
+                atlas = atlases.mesh_uv_atlas(uv, corners, config.density * best_area.sum(), config.max_texture_size)
+                texels = atlases.rasterise(atlas)
+                if texels.overlaps == 0:
+                    return atlas, texels, tpu
+                problem = f"{texels.overlaps} texels covered twice (overlapping UVs)"
+            log.info("lumitexels: the mesh's UVs are not usable (%s); building an xatlas atlas", problem)
+    atlas = atlases.xatlas_atlas(mesh.vertices, mesh.faces, mesh.normals, tpu, config.max_texture_size,
+                                 config.gutter, config.chart_max_boundary)
+    return atlas, atlases.rasterise(atlas), tpu
+
+
+def author_st(stage, name: str, atlas) -> None:
+    """``primvars:st`` (texCoord2f[], faceVarying, indexed) on the mesh, in the edit target layer."""
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(usdio.mesh_path(name)))
+    primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                       UsdGeom.Tokens.faceVarying)
+    primvar.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(atlas.uv, dtype=np.float32)))
+    primvar.SetIndices(Vt.IntArray.FromNumpy(np.ascontiguousarray(atlas.corner_index, dtype=np.int32).ravel()))
+
+
+# --------------------------------------------------------------------------- writing the table
+def _save(folder: Path, name: str, array: np.ndarray) -> Path:
+    path = folder / f"{name}.npy"
+    np.save(path, np.ascontiguousarray(array))
+    return path
+
+
+def assemble_samples(folder: Path, spill: Path, count: int, shot_files: list, shot_ids: list) -> tuple[dict, np.ndarray]:
+    """Merge per-shot sample files into the sorted table, one output array at a time.
+
+    Each shot's lumitexel indices are unique and shots come in order, so scattering shot by shot
+    at ``offsets[i] + filled[i]`` sorts by lumitexel then shot without an argsort, and only one
+    output array is resident at a time.
+
+    Returns
+    -------
+    files : dict name -> Path of ``offsets``, ``u``, ``v``, ``r``, ``shot``.
+    counts : (L,) int64 samples per lumitexel.
+    """
+    counts = np.zeros(count, dtype=np.int64)
+    for files in shot_files:
+        counts[np.load(files["lumitexel"])] += 1
+    offsets = np.zeros(count + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    total = int(offsets[-1])
+    paths = {"offsets": _save(folder, "offsets", offsets)}
+    for name, shape, dtype in (("u", (total, 3), np.float32), ("v", (total, 3), np.float32),
+                               ("r", (total, 3), np.float32), ("shot", (total,), np.int16)):
+        path = folder / f"{name}.npy"
+        out = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+        filled = np.zeros(count, dtype=np.int64)
+        for files, shot_id in zip(shot_files, shot_ids):
+            lumitexel = np.load(files["lumitexel"])
+            rows = offsets[lumitexel] + filled[lumitexel]
+            out[rows] = shot_id if name == "shot" else np.load(files[name])
+            filled[lumitexel] += 1
+        out.flush()
+        del out
+        paths[name] = path
+    shutil.rmtree(spill, ignore_errors=True)
+    return paths, counts
+
+
+def figures_of(counts: np.ndarray, rejected: dict, min_samples: int) -> dict:
+    """Key figures of the lumitexel table."""
+    figures = {"lumitexels": int(len(counts)), "samples": int(counts.sum()),
+               "samples_per_lumitexel_mean": float(counts.mean()) if len(counts) else 0.0,
+               "samples_per_lumitexel_min": int(counts.min()) if len(counts) else 0,
+               "samples_per_lumitexel_max": int(counts.max()) if len(counts) else 0,
+               "texels_without_samples": int((counts == 0).sum()),
+               "texels_below_min_samples": int((counts < min_samples).sum())}
+    seen = counts[counts > 0]
+    figures["samples_per_seen_lumitexel_mean"] = float(seen.mean()) if len(seen) else 0.0
+    figures.update({f"rejected_{reason}": int(rejected[reason]) for reason in REASONS})
+    return figures
+
+
+# --------------------------------------------------------------------------- the stage
+def run(ctx, config: Config) -> dict:
+    if config.footprint not in (2, 3):
+        raise ValueError(f"footprint must be 2 or 3, got {config.footprint}")
+    stage = ctx.stage
+    mesh = usdio.read_mesh(stage)
+    shots = usdio.read_shots(stage)
+    settings = usdio.capture_settings(stage)
+    caster = RayCaster(mesh.vertices, mesh.faces)
+
+    best_area, _ = atlases.best_projected_areas(mesh.vertices, mesh.faces, [s.camera for s in shots], caster)
+    atlas, texels, tpu = choose_atlas(ctx, config, mesh, best_area)
+    author_st(stage, ctx.name, atlas)
+    log.info("lumitexels: %dx%d atlas (%s), %d lumitexels", atlas.width, atlas.height, atlas.source, len(texels.face))
+
+    position = interpolate(mesh.vertices, mesh.faces, texels.face, texels.bary)
+    normal = interpolate(mesh.normals, mesh.faces, texels.face, texels.bary)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    surface = Surface(position, normal, face_normals(mesh.vertices, mesh.faces)[texels.face])
+
+    folder = ctx.output_dir()
+    files = {"texel": _save(folder, "texel", texels.texel.astype(np.int32)),
+             "face": _save(folder, "face", texels.face.astype(np.int32)),
+             "bary": _save(folder, "bary", texels.bary.astype(np.float32)),
+             "position": _save(folder, "position", position.astype(np.float32)),
+             "normal": _save(folder, "normal", normal.astype(np.float32)),
+             "frame": _save(folder, "frame", conventions.shading_frames(normal).astype(np.float32))}
+
+    spill = folder / ".samples"
+    spill.mkdir()
+    rejected = dict.fromkeys(REASONS, 0)
+    shot_files = []
+    with progress(len(shots), "lumitexels: shots") as bar:
+        for shot in shots:
+            image, clipped = read_linear(shot.image, settings["color_space"], settings["saturation"])
+            samples = sample_shot(surface, shot, image, clipped, caster, config.grazing_cos, config.footprint,
+                                  config.chunk)
+            del image, clipped
+            for reason, n in samples.rejected.items():
+                rejected[reason] += n
+            shot_files.append({name: _save(spill, f"{shot.name}_{name}", getattr(samples, name))
+                               for name in ("lumitexel", "u", "v", "r")})
+            bar.update()
+    sample_paths, counts = assemble_samples(folder, spill, len(texels.face), shot_files, [s.index for s in shots])
+    files.update(sample_paths)
+
+    prim = ctx.pipeline_prim()
+    usdio.set_data_paths(prim, {name: ctx.asset_path(path) for name, path in files.items()})
+    prim.CreateAttribute("svbrdf:textureWidth", Sdf.ValueTypeNames.Int).Set(int(atlas.width))
+    prim.CreateAttribute("svbrdf:textureHeight", Sdf.ValueTypeNames.Int).Set(int(atlas.height))
+    figures = figures_of(counts, rejected, config.min_samples)
+    figures.update({"shots": len(shots), "texture_width": int(atlas.width), "texture_height": int(atlas.height),
+                    "uv_source": atlas.source, "charts": int(atlas.charts), "uv_overlaps": int(texels.overlaps),
+                    "texels_per_unit": float(tpu),
+                    "atlas_coverage": float(len(texels.face) / (atlas.width * atlas.height))})
+    usdio.set_figures(prim, figures)
+    return figures

@@ -1,0 +1,365 @@
+"""Texture helpers of the asset stage: chart coverage, gutters, index / weight / preview maps.
+
+Texture arrays are ``(h, w)`` or ``(h, w, c)`` with row 0 at the top (see
+:func:`pipeline.conventions.texel_to_st`: USD ``st`` (0, 0) is the lower-left of the image).
+
+Three kinds of texels
+    *surface* texels (:func:`chart_coverage`: centre inside a UV triangle, or a lumitexel);
+    *gutter* texels: off the surface, at most ``gutter`` texels (Euclidean) from it;
+    *empty* texels: everything else (index ``EMPTY_INDEX``, weights and preview values 0).
+
+Gutters exist because renderers read textures with filtering: a bilinear lookup near a chart
+border mixes the border texel with its neighbour beyond the border, and every mip level
+averages blocks of texels. Gutter texels repeat the nearest texel carrying data *in the same
+texture* (:func:`fill_nearest`), so those mixes see the chart's own values instead of black.
+For the index texture, that is the nearest surface texel's id: a nearest lookup just across a
+chart border then still finds the cluster of the chart. For weight texture ``c`` the data are
+the texels of cluster ``c`` only: surface texels of other clusters stay exactly zero (so the
+weights are never mixed across clusters), and gutter texels take the weights of the nearest
+cluster-``c`` texel when one is within the gutter width.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from scipy import ndimage
+
+from . import conventions
+from .imageio import write_image
+
+#: Index-texture value of texels on no surface (the largest uint16).
+EMPTY_INDEX = 65535
+#: Rec. 709 luminance weights (linear RGB -> Y), for achromatic preview quantities.
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+
+
+# --------------------------------------------------------------------------- coverage
+@njit(cache=True)
+def _rasterize(tri: np.ndarray, mask: np.ndarray) -> None:
+    """Mark texels whose centre lies in (or on an edge of) any triangle of ``tri (n, 3, 2)``."""
+    height, width = mask.shape
+    for t in range(tri.shape[0]):
+        ax, ay = tri[t, 0, 0], tri[t, 0, 1]
+        bx, by = tri[t, 1, 0], tri[t, 1, 1]
+        cx, cy = tri[t, 2, 0], tri[t, 2, 1]
+        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if area == 0.0:
+            continue
+        x0 = max(int(math.floor(min(ax, bx, cx) - 0.5)), 0)
+        x1 = min(int(math.ceil(max(ax, bx, cx) - 0.5)), width - 1)
+        y0 = max(int(math.floor(min(ay, by, cy) - 0.5)), 0)
+        y1 = min(int(math.ceil(max(ay, by, cy) - 0.5)), height - 1)
+        for y in range(y0, y1 + 1):
+            py = y + 0.5
+            for x in range(x0, x1 + 1):
+                px = x + 0.5
+                w0 = ((bx - px) * (cy - py) - (by - py) * (cx - px)) / area
+                w1 = ((cx - px) * (ay - py) - (cy - py) * (ax - px)) / area
+                w2 = 1.0 - w0 - w1
+                if w0 >= -1e-9 and w1 >= -1e-9 and w2 >= -1e-9:
+                    mask[y, x] = True
+
+
+def chart_coverage(corner_st: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Texels whose centre lies inside a UV triangle (the surface the atlas covers).
+
+    Parameters
+    ----------
+    corner_st : (nf, 3, 2) float, USD ``st`` of every triangle corner.
+    width, height : texture size in texels.
+
+    Returns
+    -------
+    covered : (height, width) bool, row 0 at the top.
+    """
+    corner_st = np.asarray(corner_st, dtype=np.float64).reshape(-1, 3, 2)
+    texel = conventions.st_to_texel(corner_st.reshape(-1, 2), width, height).reshape(-1, 3, 2)
+    mask = np.zeros((height, width), dtype=np.bool_)
+    _rasterize(np.ascontiguousarray(texel), mask)
+    return mask
+
+
+# --------------------------------------------------------------------------- gutters
+def nearest_source(known: np.ndarray, max_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """For every texel, the nearest texel of ``known`` (Euclidean) and whether it is close enough.
+
+    Parameters
+    ----------
+    known : (h, w) bool, texels carrying data.
+    max_distance : texels farther than this (in texels) from every known texel get no source.
+
+    Returns
+    -------
+    rows, cols : (h, w) int, the nearest known texel (itself for known texels); -1 where
+        there is none within ``max_distance`` (or ``known`` is empty).
+    """
+    known = np.asarray(known, dtype=bool)
+    if not known.any():
+        minus = np.full(known.shape, -1, dtype=np.int64)
+        return minus, minus.copy()
+    distance, (rows, cols) = ndimage.distance_transform_edt(~known, return_indices=True)
+    far = distance > max_distance
+    rows, cols = rows.astype(np.int64), cols.astype(np.int64)
+    rows[far] = -1
+    cols[far] = -1
+    return rows, cols
+
+
+def fill_nearest(values: np.ndarray, known: np.ndarray, target: np.ndarray,
+                 max_distance: float = np.inf) -> np.ndarray:
+    """Copy into ``target`` texels the value of the nearest ``known`` texel (a copy of ``values``).
+
+    Parameters
+    ----------
+    values : (h, w) or (h, w, c), the texture.
+    known : (h, w) bool, texels whose values are data.
+    target : (h, w) bool, texels to fill (known texels are never changed).
+    max_distance : only fill texels within this many texels of a known texel.
+
+    Returns
+    -------
+    filled : same shape and dtype as ``values``.
+    """
+    out = np.array(values, copy=True)
+    rows, cols = nearest_source(known, max_distance)
+    fill = np.asarray(target, dtype=bool) & ~np.asarray(known, dtype=bool) & (rows >= 0)
+    out[fill] = out[rows[fill], cols[fill]]
+    return out
+
+
+def gutter_mask(surface: np.ndarray, gutter: int) -> np.ndarray:
+    """Off-surface texels within ``gutter`` texels (Euclidean distance) of the surface.
+
+    Parameters
+    ----------
+    surface : (h, w) bool.
+    gutter : width in texels (0: no gutter).
+
+    Returns
+    -------
+    (h, w) bool
+    """
+    surface = np.asarray(surface, dtype=bool)
+    if gutter <= 0 or not surface.any():
+        return np.zeros_like(surface)
+    distance = ndimage.distance_transform_edt(~surface)
+    return (distance > 0) & (distance <= gutter)
+
+
+# --------------------------------------------------------------------------- per-texel layout
+def texel_images(texel: np.ndarray, cluster: np.ndarray, weights: np.ndarray, width: int, height: int,
+                 surface: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Scatter lumitexels into images and fill surface texels that have no lumitexel.
+
+    A surface texel without a measurement (unseen by the cameras, or the lumitexel stage kept
+    too few samples) takes the cluster and weights of the nearest lumitexel: the surface is
+    there, so a plausible neighbour is better than a black texel in every renderer.
+
+    Parameters
+    ----------
+    texel : (L, 2) int, (column, row) of each lumitexel, row 0 at the top.
+    cluster : (L,) int, cluster id of each lumitexel.
+    weights : (L, B) float, basis weights of each lumitexel.
+    surface : (h, w) bool or None, chart coverage (:func:`chart_coverage`); lumitexel texels
+        are always surface.
+
+    Returns
+    -------
+    cluster_image : (h, w) int32, ``EMPTY_INDEX`` off the surface.
+    weight_image : (h, w, B) float32, 0 off the surface.
+    surface : (h, w) bool, the surface actually used (coverage | lumitexels).
+    filled : int, surface texels filled from a neighbour.
+    """
+    texel = np.asarray(texel, dtype=np.int64)
+    cols, rows = texel[:, 0], texel[:, 1]
+    if len(texel) and (cols.min() < 0 or rows.min() < 0 or cols.max() >= width or rows.max() >= height):
+        raise ValueError(f"lumitexel texels outside the {width}x{height} texture")
+    measured = np.zeros((height, width), dtype=bool)
+    measured[rows, cols] = True
+    cluster_image = np.full((height, width), EMPTY_INDEX, dtype=np.int32)
+    cluster_image[rows, cols] = np.asarray(cluster, dtype=np.int32)
+    weight_image = np.zeros((height, width, weights.shape[1]), dtype=np.float32)
+    weight_image[rows, cols] = np.asarray(weights, dtype=np.float32)
+    surface = measured if surface is None else (np.asarray(surface, dtype=bool) | measured)
+    missing = surface & ~measured
+    if missing.any():
+        source_rows, source_cols = nearest_source(measured)
+        cluster_image[missing] = cluster_image[source_rows[missing], source_cols[missing]]
+        weight_image[missing] = weight_image[source_rows[missing], source_cols[missing]]
+    return cluster_image, weight_image, surface, int(missing.sum())
+
+
+def index_texture(cluster_image: np.ndarray, surface: np.ndarray, gutter: int) -> np.ndarray:
+    """The cluster-index texture: surface ids, gutter = id of the nearest surface texel.
+
+    Parameters
+    ----------
+    cluster_image : (h, w) int, cluster id on surface texels.
+    surface : (h, w) bool.
+    gutter : gutter width in texels.
+
+    Returns
+    -------
+    (h, w) uint16, ``EMPTY_INDEX`` on empty texels.
+    """
+    if cluster_image[surface].size and cluster_image[surface].max() >= EMPTY_INDEX:
+        raise ValueError(f"cluster ids must be below {EMPTY_INDEX} (the empty index)")
+    index = np.where(surface, cluster_image, EMPTY_INDEX)
+    index = fill_nearest(index, surface, gutter_mask(surface, gutter), gutter)
+    return index.astype(np.uint16)
+
+
+def weight_texture(cluster_image: np.ndarray, weight_image: np.ndarray, surface: np.ndarray,
+                   cluster: int, gutter: int) -> np.ndarray:
+    """Basis-weight texture of one cluster: its texels' weights, zero on every other surface texel.
+
+    Gutter texels (off the surface, within ``gutter`` texels of a texel of this cluster) repeat
+    the weights of the nearest texel of this cluster, so bilinear lookups and mip levels at the
+    cluster's chart borders see its own weights.
+
+    Parameters
+    ----------
+    cluster_image : (h, w) int; weight_image : (h, w, B) float; surface : (h, w) bool.
+
+    Returns
+    -------
+    (h, w, B) float32
+    """
+    mine = surface & (cluster_image == cluster)
+    texture = np.where(mine[..., None], weight_image, 0.0).astype(np.float32)
+    return fill_nearest(texture, mine, ~surface, gutter)
+
+
+def write_index(path, index: np.ndarray):
+    """Write the index texture as a one-channel uint16 image (PNG or TIFF), values unscaled."""
+    index = np.asarray(index)
+    if index.dtype != np.uint16:
+        raise ValueError(f"index texture must be uint16, got {index.dtype}")
+    return write_image(path, index, "uint16")
+
+
+def write_float(path, pixels: np.ndarray, dtype: str = "float"):
+    """Write a float texture (EXR: ``float`` or ``half`` channels), linear values as they are."""
+    return write_image(path, np.asarray(pixels, dtype=np.float32), dtype)
+
+
+def make_tiled_copy(source, destination, mipmap: bool = True) -> None:
+    """Tiled (and, unless ``mipmap`` is False, mip-mapped) copy for OIIO-based renderers.
+
+    The index texture must be copied with ``mipmap=False``: averaging ids is meaningless.
+
+    Raises
+    ------
+    RuntimeError with OIIO's message when maketx fails.
+    """
+    import OpenImageIO as oiio
+
+    config = oiio.ImageSpec()
+    config.attribute("maketx:nomipmap", 0 if mipmap else 1)
+    # Box-filtered mips: the average of a block, which is what the weight textures are built for.
+    config.attribute("maketx:filtername", "box")
+    config.attribute("maketx:constant_color_detect", 0)
+    if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, str(source), str(destination), config):
+        raise RuntimeError(f"{destination}: make_texture failed: {oiio.geterror()}")
+
+
+# --------------------------------------------------------------------------- preview mapping
+def lafortune_to_roughness(exponent: np.ndarray) -> np.ndarray:
+    """UsdPreviewSurface / Principled ``roughness`` whose GGX lobe has the Lafortune lobe's width.
+
+    The Lafortune lobe ``cos^n(a)`` is a function of the angle ``a`` between the view and the
+    mirror direction of the light; a microfacet lobe is a function of the half-vector angle
+    ``h``, and at normal incidence ``a = 2 h`` exactly. The half-maximum of the Lafortune lobe
+    is at ``a = acos(2^(-1/n))``, so ``h = a / 2``. GGX ``D(h) / D(0) = alpha^4 /
+    (cos^4 h (alpha^2 + tan^2 h)^2)`` is 1/2 where ``alpha^2 = sin^2 h / (sqrt 2 - cos^2 h)``.
+    UsdPreviewSurface (and Blender's Principled BSDF) square their roughness: ``alpha =
+    roughness^2``. For large n this is ``roughness ~ 0.956 n^(-1/4)`` (a Blinn-Phong exponent
+    of ~4n on the half vector, not n/4).
+
+    Parameters
+    ----------
+    exponent : (...) float, Lafortune exponents n >= 1 (smaller values are treated as 1).
+
+    Returns
+    -------
+    roughness : (...) float64 in (0, 1].
+    """
+    n = np.maximum(np.asarray(exponent, dtype=np.float64), 1.0)
+    half = 0.5 * np.arccos(np.power(2.0, -1.0 / n))
+    alpha_sq = np.sin(half) ** 2 / (math.sqrt(2.0) - np.cos(half) ** 2)
+    return np.clip(alpha_sq ** 0.25, 0.0, 1.0)
+
+
+def lobe_albedo(cz: np.ndarray, exponent: np.ndarray) -> np.ndarray:
+    """Directional albedo of Lafortune lobes at normal incidence: ``Cz^n 2 pi / (n + 2)``.
+
+    With the light along the normal, ``ux = uy = 0`` and the lobe is ``(Cz vz)^n`` whatever
+    ``Cxy``; integrating it times ``vz`` over the hemisphere gives the formula exactly. This is
+    what a microfacet model's ``F0`` reflects at normal incidence.
+
+    Parameters
+    ----------
+    cz, exponent : (...) float, same shape.
+
+    Returns
+    -------
+    (...) float64, 0 where ``Cz <= 0``.
+    """
+    cz = np.asarray(cz, dtype=np.float64)
+    n = np.asarray(exponent, dtype=np.float64)
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        log_peak = n * np.log(np.where(cz > 0, cz, 1.0))
+        albedo = np.exp(np.minimum(log_peak, 300.0)) * 2.0 * np.pi / (n + 2.0)
+    return np.where((cz > 0) & (n > 0), albedo, 0.0)
+
+
+def f0_to_ior(f0: np.ndarray) -> np.ndarray:
+    """Dielectric IOR whose normal-incidence Fresnel ``((ior - 1) / (ior + 1))^2`` is ``f0``."""
+    root = np.sqrt(np.clip(np.asarray(f0, dtype=np.float64), 0.0, 0.9))
+    return (1.0 + root) / (1.0 - root)
+
+
+def preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, weight_image: np.ndarray,
+                   surface: np.ndarray) -> dict[str, np.ndarray]:
+    """UsdPreviewSurface (metallic workflow, metallic 0) inputs per surface texel.
+
+    The texel's BRDF is ``sum_b w_b f_(c,b)``: its diffuse part is exactly
+    ``sum_b w_b rho_d(c,b)``, and its lobes' albedo at normal incidence is exactly the weighted
+    sum of the basis lobes' albedos (the albedo is linear in the BRDF). The lobe width is the
+    albedo-weighted mean exponent (summing exponents would make the width depend on the weight
+    scale). Specular colour is not carried: ``F0`` is the luminance of the lobe albedo.
+
+    Parameters
+    ----------
+    basis_params : (C, B, 3, P) Lafortune parameters.
+    cluster_image : (h, w) int; weight_image : (h, w, B) float; surface : (h, w) bool.
+
+    Returns
+    -------
+    dict of (h, w, ...) float32 arrays (zero off the surface): ``diffuse`` (h, w, 3) = pi rho_d
+    clipped to [0, 1]; ``roughness`` (h, w); ``f0`` (h, w); ``ior`` (h, w) (1.5 off the
+    surface); ``exponent`` (h, w), the mean exponent.
+    """
+    from .brdf import lafortune
+
+    rho_d, _cxy, cz, n = lafortune.split_params(np.asarray(basis_params, dtype=np.float64))
+    albedo = lobe_albedo(cz, n)  # (C, B, K, 3)
+    energy = albedo @ LUMINANCE  # (C, B, K)
+    height, width = cluster_image.shape
+    out = {"diffuse": np.zeros((height, width, 3)), "f0": np.zeros((height, width)),
+           "exponent": np.zeros((height, width))}
+    rows, cols = np.nonzero(surface)
+    c = cluster_image[rows, cols]
+    w = weight_image[rows, cols].astype(np.float64)  # (m, B)
+    out["diffuse"][rows, cols] = np.pi * np.einsum("mb,mbk->mk", w, rho_d[c])
+    lobe_energy = w[:, :, None] * energy[c]  # (m, B, K)
+    total = lobe_energy.sum(axis=(1, 2))
+    out["f0"][rows, cols] = total
+    mean_n = (lobe_energy * n[c].mean(axis=-1)).sum(axis=(1, 2)) / np.where(total > 0, total, 1.0)
+    out["exponent"][rows, cols] = np.where(total > 0, mean_n, 1.0)
+    out["diffuse"] = np.clip(out["diffuse"], 0.0, 1.0)
+    out["roughness"] = np.where(surface, lafortune_to_roughness(out["exponent"]), 1.0)
+    out["ior"] = np.where(surface, f0_to_ior(out["f0"]), 1.5)
+    return {key: value.astype(np.float32) for key, value in out.items()}

@@ -138,7 +138,8 @@ def project(points: np.ndarray, K: np.ndarray, world_to_camera: np.ndarray, dist
     depth : (n,) float64, camera-space z (positive in front of the camera).
     """
     points = np.asarray(points, dtype=np.float64)
-    cam = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+    # einsum, not @: a threaded BLAS call on (n, 3) x (3, 3) costs more than the arithmetic here.
+    cam = np.einsum("ij,nj->ni", world_to_camera[:3, :3], points) + world_to_camera[:3, 3]
     z = cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         xn, yn = cam[:, 0] / z, cam[:, 1] / z
@@ -175,7 +176,7 @@ def camera_rays(pixels: np.ndarray, K: np.ndarray, world_to_camera: np.ndarray, 
     if distortion is not None and np.any(np.asarray(distortion, dtype=float)):
         xn, yn = undistort(xn, yn, distortion)
     cam_dirs = np.stack([xn, yn, np.ones_like(xn)], axis=1)
-    dirs = cam_dirs @ world_to_camera[:3, :3]  # R^T d, row-vector form
+    dirs = np.einsum("ji,nj->ni", world_to_camera[:3, :3], cam_dirs)  # R^T d
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     origins = np.broadcast_to(camera_centre(world_to_camera), dirs.shape).copy()
     return origins, dirs

@@ -5,9 +5,10 @@ Repairs, in order (each one's removed-element count is reported):
 
 1. merge duplicate vertices (exactly coincident positions: split seams of a scan export);
 2. remove duplicate faces (the same three vertices);
-3. remove zero-area faces (collinear or repeated corners: no normal, no BRDF sample);
-4. repair non-manifold edges (pymeshlab removes the fewest faces that make every edge have at
-   most two faces: the lumitexel stage's ray casting and normal interpolation assume a surface);
+3. remove zero-area faces (collinear or repeated corners, to a relative tolerance: no normal);
+4. repair non-manifold edges (edges of three or more faces): the loosest faces on such an edge
+   (most open edges: fins, flaps) are dropped first, pymeshlab fixes any remainder; the
+   lumitexel stage's ray casting and normal interpolation assume a 2-manifold surface;
 5. remove small disconnected pieces (fewer than ``min_component_fraction`` of the faces:
    floating scan debris that would occlude shots);
 6. remove unreferenced vertices.
@@ -36,6 +37,7 @@ class CleanOptions:
     repair_non_manifold_edges: bool = True
     min_component_fraction: float = 0.002
     remove_unreferenced_vertices: bool = True
+    degenerate_height: float = 1e-5
     taubin_steps: int = 0
     taubin_lambda: float = 0.5
     taubin_mu: float = -0.53
@@ -53,6 +55,82 @@ def _meshset(vertices: np.ndarray, faces: np.ndarray):
 def _counts(meshset) -> tuple[int, int]:
     mesh = meshset.current_mesh()
     return mesh.vertex_number(), mesh.face_number()
+
+
+def _edge_faces(faces: np.ndarray):
+    """Undirected edges of every face: ``edge id (nf, 3)`` and the face count of each edge id."""
+    edges = np.sort(np.stack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], axis=1), axis=2)
+    _, ids, counts = np.unique(edges.reshape(-1, 2), axis=0, return_inverse=True, return_counts=True)
+    return ids.reshape(-1, 3), counts
+
+
+def loose_non_manifold_faces(faces: np.ndarray, rounds: int = 10) -> np.ndarray:
+    """Faces to drop so that no edge has more than two faces, preferring "loose" faces.
+
+    On an edge with three or more faces, the faces with the most boundary edges go first: a fin
+    or a dangling flap (scan artefacts) has open edges, the surface around it has none.
+    pymeshlab's own repair removes *some* minimal set, which can punch a hole in the surface
+    and keep the fin.
+
+    Parameters
+    ----------
+    faces : (nf, 3) int.
+
+    Returns
+    -------
+    (nf,) bool, True for the faces to remove.
+    """
+    drop = np.zeros(len(faces), dtype=bool)
+    for _ in range(rounds):
+        keep = np.nonzero(~drop)[0]
+        ids, counts = _edge_faces(faces[keep])
+        if counts.max(initial=0) <= 2:
+            break
+        looseness = (counts[ids] == 1).sum(axis=1)
+        for edge in np.nonzero(counts > 2)[0]:
+            local = np.nonzero((ids == edge).any(axis=1))[0]
+            # Loosest first; among equals the later face (appended geometry) goes first.
+            order = local[np.lexsort((-local, -looseness[local]))]
+            drop[keep[order[: len(order) - 2]]] = True
+    return drop
+
+
+def degenerate_faces(vertices: np.ndarray, faces: np.ndarray, height: float = 1e-5) -> np.ndarray:
+    """Faces of (numerically) zero area: height over the longest edge below ``height``.
+
+    Exact zero is the wrong test once points went through float32 (USD, PLY): a corner on the
+    opposite edge is then off by ~1e-8 relative. A triangle 1e5 times longer than high has no
+    usable normal either.
+
+    Returns
+    -------
+    (nf,) bool.
+    """
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    double_area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    longest = np.max([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
+                      np.linalg.norm(a - c, axis=1)], axis=0)
+    return double_area <= height * longest**2
+
+
+def _remove_degenerate_faces(meshset, height: float):
+    mesh = meshset.current_mesh()
+    vertices = np.asarray(mesh.vertex_matrix(), dtype=np.float64)
+    faces = np.asarray(mesh.face_matrix(), dtype=np.int32)
+    bad = degenerate_faces(vertices, faces, height)
+    return _meshset(vertices, faces[~bad]) if bad.any() else meshset
+
+
+def _repair_non_manifold_edges(meshset):
+    """Drop loose faces on non-manifold edges, then let pymeshlab fix whatever remains."""
+    mesh = meshset.current_mesh()
+    vertices = np.asarray(mesh.vertex_matrix(), dtype=np.float64)
+    faces = np.asarray(mesh.face_matrix(), dtype=np.int32)
+    drop = loose_non_manifold_faces(faces)
+    if drop.any():
+        meshset = _meshset(vertices, faces[~drop])
+    meshset.meshing_repair_non_manifold_edges()
+    return meshset
 
 
 def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanOptions = CleanOptions()):
@@ -79,17 +157,22 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanOptions = 
     report = {}
     steps = [
         # Zero-area first: merging vertices later collapses more faces, counted there too.
-        ("zero_area_faces", options.remove_zero_area_faces, meshset.meshing_remove_null_faces, {}),
-        ("duplicate_vertices", options.merge_duplicate_vertices, meshset.meshing_remove_duplicate_vertices, {}),
-        ("duplicate_faces", options.remove_duplicate_faces, meshset.meshing_remove_duplicate_faces, {}),
-        ("non_manifold_faces", options.repair_non_manifold_edges, meshset.meshing_repair_non_manifold_edges, {}),
-        ("small_piece_faces", options.min_component_fraction > 0, meshset.meshing_remove_connected_component_by_face_number,
+        ("zero_area_faces", options.remove_zero_area_faces, None, {}),
+        ("duplicate_vertices", options.merge_duplicate_vertices, "meshing_remove_duplicate_vertices", {}),
+        ("duplicate_faces", options.remove_duplicate_faces, "meshing_remove_duplicate_faces", {}),
+        ("non_manifold_faces", options.repair_non_manifold_edges, None, {}),
+        ("small_piece_faces", options.min_component_fraction > 0, "meshing_remove_connected_component_by_face_number",
          {"mincomponentsize": max(int(np.ceil(options.min_component_fraction * len(faces))), 1), "removeunref": False}),
-        ("unreferenced_vertices", options.remove_unreferenced_vertices, meshset.meshing_remove_unreferenced_vertices, {}),
+        ("unreferenced_vertices", options.remove_unreferenced_vertices, "meshing_remove_unreferenced_vertices", {}),
     ]
-    for key, enabled, action, kwargs in steps:
+    for key, enabled, name, kwargs in steps:
+        action = getattr(meshset, name) if name else None
         nv, nf = _counts(meshset)
-        if enabled:
+        if enabled and key == "non_manifold_faces":
+            meshset = _repair_non_manifold_edges(meshset)
+        elif enabled and key == "zero_area_faces":
+            meshset = _remove_degenerate_faces(meshset, options.degenerate_height)
+        elif enabled:
             action(**kwargs)
         dv, df = nv - _counts(meshset)[0], nf - _counts(meshset)[1]
         if key == "duplicate_vertices":
@@ -138,7 +221,9 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int | None =
         raise MeshPrepError("decimate: give exactly one of target_faces or max_error")
 
     def run(count: int):
-        v, f = fast_simplification.simplify(np.asarray(vertices, np.float64), np.asarray(faces, np.int32),
+        # Fresh writable C arrays: the extension rejects read-only views (e.g. of USD arrays).
+        v, f = fast_simplification.simplify(np.array(vertices, np.float64, order="C"),
+                                            np.array(faces, np.int32, order="C"),
                                             target_count=int(count), agg=aggressiveness)
         return v, f.astype(np.int32)
 

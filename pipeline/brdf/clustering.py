@@ -154,7 +154,12 @@ def _global_recluster(state, params, assign):
         new = np.argmin(err, axis=1).astype(np.int32)
         changed = np.flatnonzero(new != assign)
         frac = len(changed) / max(len(assign), 1)
-        touched = np.union1d(assign[changed], new[changed])
+        # refit only clusters whose membership changed noticeably (>= 1 %): a refit after a
+        # handful of moved lumitexels changes nothing but costs a full optimisation
+        n_c = params.shape[0]
+        moved = np.bincount(assign[changed], minlength=n_c) + np.bincount(new[changed], minlength=n_c)
+        size = np.bincount(new, minlength=n_c)
+        touched = np.flatnonzero(moved >= np.maximum(2, 0.01 * size))
         assign = new
         # drop clusters that lost every member
         used = np.unique(assign)
@@ -176,7 +181,7 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
                        epsilon: float = 0.01, max_global_iterations: int = 10,
                        max_local_iterations: int = 8, split_margin: float = 0.02,
                        max_clusters: int = 32, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT,
-                       refit_evals: int = 60, single_evals: int = 200, progress=None) -> Clustering:
+                       refit_evals: int = 40, single_evals: int = 200, progress=None) -> Clustering:
     """Cluster the lumitexels ``sel`` by splitting and reclustering (seed 6.2 - 6.4).
 
     Parameters

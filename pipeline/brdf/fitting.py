@@ -70,6 +70,33 @@ def sample_rows(offsets: np.ndarray, sel: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- numba kernels
+@njit(cache=True, fastmath=False)
+def _jac_into(params, j, c, dxy, dz, uz, jac):
+    """jac[j, c, :] = d(f_c u_z)/d params[j, c, :] (explicit indexing, no views); returns f_c u_z."""
+    k = (params.shape[2] - 1) // 3
+    val = params[j, c, 0]
+    jac[j, c, 0] = uz
+    for i in range(k):
+        b = params[j, c, 1 + 3 * i] * dxy + params[j, c, 2 + 3 * i] * dz
+        if b > 0.0:
+            n = params[j, c, 3 + 3 * i]
+            lb = math.log(b)
+            e = n * lb
+            if e > lf._LOG_CLAMP:
+                e = lf._LOG_CLAMP
+            t = math.exp(e)
+            val += t
+            dt_db = n * t / b * uz
+            jac[j, c, 1 + 3 * i] = dt_db * dxy
+            jac[j, c, 2 + 3 * i] = dt_db * dz
+            jac[j, c, 3 + 3 * i] = t * lb * uz
+        else:
+            jac[j, c, 1 + 3 * i] = 0.0
+            jac[j, c, 2 + 3 * i] = 0.0
+            jac[j, c, 3 + 3 * i] = 0.0
+    return val * uz
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
     """Weighted SSE of ``pred_L = sum_j t[L, j] f_j u_z`` and its gradient wrt ``params``.
@@ -84,8 +111,10 @@ def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
     acc_g = np.zeros((nb, m, 3, p))
     for b in prange(nb):
         jac = np.zeros((m, 3, p))
-        val = np.zeros((m, 3))
+        g = np.zeros((m, 3, p))
         res = np.zeros(3)
+        e = 0.0
+        cnt = 0.0
         lo = b * n_sel // nb
         hi = (b + 1) * n_sel // nb
         for li in range(lo, hi):
@@ -94,31 +123,32 @@ def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
                 dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
                 dz = u[s, 2] * v[s, 2]
                 uz = u[s, 2]
-                for c in range(3):
-                    res[c] = -r[s, c]
+                res[0] = -r[s, 0]
+                res[1] = -r[s, 1]
+                res[2] = -r[s, 2]
                 for j in range(m):
                     tj = t[li, j]
                     if tj == 0.0:
                         continue
                     for c in range(3):
                         if want_grad:
-                            val[j, c] = lf.radiance_jacobian_row(params[j], c, dxy, dz, uz, jac[j, c])
+                            res[c] += tj * _jac_into(params, j, c, dxy, dz, uz, jac)
                         else:
-                            val[j, c] = lf.brdf_value(params[j], c, dxy, dz) * uz
-                        res[c] += tj * val[j, c]
-                e = 0.0
+                            res[c] += tj * lf.brdf_value(params[j], c, dxy, dz) * uz
                 for c in range(3):
                     w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
                     e += res[c] * w
                     if want_grad:
                         for j in range(m):
-                            tj = t[li, j]
-                            if tj == 0.0:
+                            tw = 2.0 * t[li, j] * w
+                            if tw == 0.0:
                                 continue
                             for q in range(p):
-                                acc_g[b, j, c, q] += 2.0 * tj * w * jac[j, c, q]
-                acc_e[b] += e
-                acc_n[b] += 1.0
+                                g[j, c, q] += tw * jac[j, c, q]
+                cnt += 1.0
+        acc_e[b] = e
+        acc_n[b] = cnt
+        acc_g[b] = g
     grad = np.zeros((m, 3, p))
     for b in range(nb):
         grad += acc_g[b]
@@ -299,13 +329,17 @@ def make_feasible(params) -> np.ndarray:
     return p
 
 
-def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-9, xtol_rel=1e-7):
+def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7, scale=None):
     """Minimise ``objective(params) -> (value, grad)`` over m BRDFs with nlopt LD_SLSQP.
 
     Parameters
     ----------
     objective : callable, params (m, 3, P) float64 -> (float, (m, 3, P) gradient)
     params0 : (m, 3, P) start (made feasible first)
+    scale : (m, 3, P) or None, diagonal preconditioner in internal coordinates: the optimiser
+        works on ``y = x * scale`` (boxes stay boxes). With ``scale = sqrt(diag(H))`` of the
+        Gauss-Newton matrix every variable has unit curvature, which spares SLSQP's BFGS most
+        of its iterations (a lobe height at N = 200 is ~1000x as sensitive as rho_d).
 
     Returns
     -------
@@ -316,38 +350,42 @@ def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-9, xtol_rel=1e-7
     p0 = make_feasible(params0)
     shape = p0.shape
     lb, ub = _internal_bounds(shape)
+    sc = np.ones(p0.size) if scale is None else np.asarray(scale, dtype=np.float64).ravel()
     x0 = np.clip(_to_internal(p0), lb, ub).ravel()
-    best = {"x": x0.copy(), "f": math.inf, "n": 0}
+    lb, ub = lb.ravel() * sc, ub.ravel() * sc
+    y0 = x0 * sc
+    best = {"x": y0.copy(), "f": math.inf, "n": 0}
     scale = {"s": None}
 
     def feasible(p):
         g, _ = lf.energy_constraint(p.reshape((-1,) + shape[-2:]), log_n=True)
         return bool(np.all(g <= 1e-7))
 
-    def f(x, grad):
+    def f(y, grad):
+        x = y / sc
         p = _from_internal(x.reshape(shape))
         val, g = objective(p)
         if scale["s"] is None:  # O(1) objective: SLSQP's tolerances and line search like that
             scale["s"] = 1.0 / max(val, 1e-300)
         best["n"] += 1
         if val < best["f"] and np.all(np.isfinite(g)) and feasible(p):
-            best["f"], best["x"] = val, x.copy()
+            best["f"], best["x"] = val, y.copy()
         if grad.size:
             gi = np.array(g, dtype=np.float64)
             gi[..., 3::3] *= p[..., 3::3]  # d/d log N = N d/dN
-            grad[:] = gi.ravel() * scale["s"]
+            grad[:] = gi.ravel() * (scale["s"] / sc)
         return float(val * scale["s"])
 
-    def cons(result, x, grad):
-        p = _from_internal(x.reshape(shape)).reshape((-1,) + shape[-2:])
+    def cons(result, y, grad):
+        p = _from_internal((y / sc).reshape(shape)).reshape((-1,) + shape[-2:])
         g, dg = lf.energy_constraint(p, log_n=True)
         result[:] = g
         if grad.size:
-            grad[:] = dg
+            grad[:] = dg / sc[None, :]
 
     opt = nlopt.opt(nlopt.LD_SLSQP, x0.size)
-    opt.set_lower_bounds(lb.ravel())
-    opt.set_upper_bounds(ub.ravel())
+    opt.set_lower_bounds(lb)
+    opt.set_upper_bounds(ub)
     opt.set_min_objective(f)
     ncons = int(np.prod(shape[:-1])) * ((shape[-1] - 1) // 3) * 2
     if ncons:
@@ -356,13 +394,28 @@ def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-9, xtol_rel=1e-7
     opt.set_xtol_rel(xtol_rel)
     opt.set_maxeval(int(maxeval))
     try:
-        opt.optimize(x0)
+        opt.optimize(np.clip(y0, lb, ub))
     except (nlopt.RoundoffLimited, ValueError, RuntimeError):
         pass  # SLSQP gives up at round-off; the best feasible point seen is still valid
     if not math.isfinite(best["f"]):
         val, _ = objective(_from_internal(x0.reshape(shape)))
         best["f"] = val
-    return _from_internal(best["x"].reshape(shape)), float(best["f"]), best["n"]
+    return _from_internal((best["x"] / sc).reshape(shape)), float(best["f"]), best["n"]
+
+
+def gn_scale(params, offsets, u, v, r, sel, intensity_weight=DEFAULT_INTENSITY_WEIGHT):
+    """Diagonal preconditioner ``sqrt(diag(H))`` in internal (log N) coordinates, (3, P).
+
+    Normalised to a median of 1 and floored at 1e-3 of it, so that parameters the data do not
+    constrain (a zero lobe) keep a finite scale.
+    """
+    p = make_feasible(params)
+    h, _, _, _ = _gn_kernel(p, sel, offsets, u, v, r, error_matrix(intensity_weight))
+    d = np.ones_like(p)
+    d[:, 3::3] = p[:, 3::3]
+    diag = np.sqrt(np.maximum(np.diag(h).reshape(p.shape), 0.0)) * d
+    med = np.median(diag[diag > 0]) if np.any(diag > 0) else 1.0
+    return np.maximum(diag / med, 1e-3)
 
 
 # --------------------------------------------------------------------------- single-BRDF fits
@@ -448,16 +501,23 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
     else:
         starts = [np.asarray(init, dtype=np.float64)]
     evals = 0
+    if len(sel) == 0:
+        return BrdfFit(params=make_feasible(starts[0]), error=0.0, samples=0, evaluations=0)
+
+    def run(start, budget):
+        # (gn_scale preconditioning was measured: no fewer evaluations, so unscaled)
+        return minimize_brdfs(objective, start[None], maxeval=budget)
+
     if len(starts) > 1:
         trials = []
         for s in starts:
-            p, val, n = minimize_brdfs(objective, s[None], maxeval=start_evals)
+            p, val, n = run(s, start_evals)
             trials.append((val, p[0]))
             evals += n
         start = min(trials, key=lambda t: t[0])[1]
     else:
         start = starts[0]
-    p, val, n = minimize_brdfs(objective, start[None], maxeval=maxeval)
+    p, val, n = run(start, maxeval)
     count = int(offsets[sel + 1].sum() - offsets[sel].sum()) if len(sel) else 0
     return BrdfFit(params=p[0], error=val / max(count, 1), samples=count, evaluations=evals + n)
 

@@ -67,7 +67,7 @@ class MaterialFitConfig:
     """Cap on the number of clusters in automatic mode."""
     variant_delta: float = 0.2
     """Relative rho_d / N change of the two variant BRDFs in each basis."""
-    refit_evals: int = 60
+    refit_evals: int = 40
     """Objective evaluations of warm-started refits during clustering."""
     final_evals: int = 150
     """Objective evaluations of the final per-cluster refit."""

@@ -167,14 +167,41 @@ class Surface:
     position : (L, 3) float64, world coordinates.
     normal : (L, 3) float64, unit interpolated (shading) normals.
     geometric : (L, 3) float64, unit face normals (ray origins are offset along these).
+    frame : (L, 3, 3) float32, :func:`pipeline.conventions.shading_frames` of ``normal``, as
+        stored: u and v are expressed in exactly the frames the table holds.
     """
 
     position: np.ndarray
     normal: np.ndarray
     geometric: np.ndarray
+    frame: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.frame is None:
+            self.frame = conventions.shading_frames(np.asarray(self.normal, dtype=np.float64)).astype(np.float32)
 
     def __len__(self) -> int:
         return len(self.position)
+
+
+@njit(parallel=True, cache=True)
+def _view_facing(position, frame, eye, view):
+    """Local view directions ``view (n, 3)`` (frame rows times the unit vector to the eye)."""
+    for i in prange(position.shape[0]):
+        dx, dy, dz = eye[0] - position[i, 0], eye[1] - position[i, 1], eye[2] - position[i, 2]
+        norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+        dx, dy, dz = dx / norm, dy / norm, dz / norm
+        for k in range(3):
+            view[i, k] = frame[i, k, 0] * dx + frame[i, k, 1] * dy + frame[i, k, 2] * dz
+
+
+@njit(parallel=True, cache=True)
+def _to_local_indexed(frame, index, vectors, out):
+    """``out[j] = frame[index[j]] @ vectors[j]``: world vectors into the frames of a subset."""
+    for j in prange(index.shape[0]):
+        f = frame[index[j]]
+        for k in range(3):
+            out[j, k] = f[k, 0] * vectors[j, 0] + f[k, 1] * vectors[j, 1] + f[k, 2] * vectors[j, 2]
 
 
 @dataclass
@@ -240,44 +267,48 @@ def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, 
     for start in range(0, len(surface), chunk):
         stop = min(start + chunk, len(surface))
         points = surface.position[start:stop]
-        frames = conventions.shading_frames(surface.normal[start:stop])
-        to_eye = eye[None, :] - points
-        to_eye /= np.linalg.norm(to_eye, axis=1, keepdims=True)
-        view = conventions.to_local(to_eye, frames)
+        # Cheapest test first, on everything: facing the camera.
+        view = np.empty((stop - start, 3))
+        _view_facing(points, surface.frame[start:stop], np.asarray(eye, dtype=np.float64), view)
+        index = np.flatnonzero(view[:, 2] > grazing_cos)
         if light.kind == "point":
-            to_light, falloff, distance = conventions.incident_light(points, light_position=light.position)
+            to_light, falloff, distance = conventions.incident_light(points[index], light_position=light.position)
         else:
-            to_light, falloff, distance = conventions.incident_light(points, light_direction=light.direction)
-        incoming = conventions.to_local(to_light, frames)
-
-        index = np.flatnonzero((incoming[:, 2] > grazing_cos) & (view[:, 2] > grazing_cos))
-        rejected["backfacing"] += (stop - start) - len(index)
+            to_light, falloff, distance = conventions.incident_light(points[index], light_direction=light.direction)
+        incoming = np.empty((len(index), 3))
+        _to_local_indexed(surface.frame[start:stop], index, to_light, incoming)
+        keep = incoming[:, 2] > grazing_cos
+        rejected["backfacing"] += (stop - start) - int(keep.sum())
+        # From here on every array is aligned with ``index`` (positions within the chunk).
+        index, to_light, falloff, distance, incoming = (a[keep] for a in (index, to_light, falloff, distance, incoming))
 
         pixels, depth = conventions.project(points[index], K, camera.world_to_camera, camera.distortion)
         pixels[depth <= 0] = np.nan
         values, status = bilinear_lookup(image, clipped, pixels, footprint)
         keep = status != OUTSIDE
         rejected["outside_image"] += int((~keep).sum())
-        index, values, status = index[keep], values[keep], status[keep]
+        index, to_light, falloff, distance, incoming, values, status = (
+            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status))
 
         geometric = surface.geometric[start:stop]
         keep = caster.visible_from(points[index], eye, geometric[index])
         rejected["not_visible"] += int((~keep).sum())
-        index, values, status = index[keep], values[keep], status[keep]
+        index, to_light, falloff, distance, incoming, values, status = (
+            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status))
 
-        keep = caster.lit_by(points[index], to_light[index], distance[index], geometric[index])
+        keep = caster.lit_by(points[index], to_light, distance, geometric[index])
         rejected["shadowed"] += int((~keep).sum())
-        index, values, status = index[keep], values[keep], status[keep]
+        index, falloff, incoming, values, status = (a[keep] for a in (index, falloff, incoming, values, status))
 
         rejected["nonfinite"] += int((status == NONFINITE).sum())
         rejected["saturated"] += int((status == SATURATED).sum())
         keep = status == OK
-        index, values = index[keep], values[keep]
-        r = reflected(values, shot.exposure, light.intensity, falloff[index])
-        finite = np.isfinite(r).all(axis=1)  # e.g. a zero-intensity channel
-        rejected["nonfinite"] += int((~finite).sum())
-        index, r = index[finite], r[finite]
-        kept.append((start + index, incoming[index].astype(np.float32), view[index].astype(np.float32),
+        index, falloff, incoming, values = (a[keep] for a in (index, falloff, incoming, values))
+        r = reflected(values, shot.exposure, light.intensity, falloff)
+        keep = np.isfinite(r).all(axis=1)  # e.g. a zero-intensity channel
+        rejected["nonfinite"] += int((~keep).sum())
+        index, incoming, r = index[keep], incoming[keep], r[keep]
+        kept.append((start + index, incoming.astype(np.float32), view[index].astype(np.float32),
                      r.astype(np.float32)))
     lumitexel, u, v, r = (np.concatenate(parts) for parts in zip(*kept)) if kept else (
         np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32))
@@ -428,7 +459,7 @@ def run(ctx, config: Config) -> dict:
              "bary": _save(folder, "bary", texels.bary.astype(np.float32)),
              "position": _save(folder, "position", position.astype(np.float32)),
              "normal": _save(folder, "normal", normal.astype(np.float32)),
-             "frame": _save(folder, "frame", conventions.shading_frames(normal).astype(np.float32))}
+             "frame": _save(folder, "frame", surface.frame)}
 
     spill = folder / ".samples"
     spill.mkdir()

@@ -35,7 +35,10 @@ class Config:
     """Remove faces repeating another face's three vertices."""
 
     remove_zero_area_faces: bool = True
-    """Remove degenerate faces (zero area)."""
+    """Remove degenerate faces (zero area, to the tolerance ``degenerate_height``)."""
+
+    degenerate_height: float = 1e-5
+    """A face is degenerate when its height is below this fraction of its longest edge."""
 
     repair_non_manifold_edges: bool = True
     """Remove the fewest faces that leave every edge with at most two faces."""
@@ -67,10 +70,12 @@ class Config:
 
 
 def _options(config: Config) -> meshclean.CleanOptions:
-    return meshclean.CleanOptions(config.merge_duplicate_vertices, config.remove_duplicate_faces,
-                                  config.remove_zero_area_faces, config.repair_non_manifold_edges,
-                                  config.min_component_fraction, True, config.taubin_steps,
-                                  config.taubin_lambda, config.taubin_mu)
+    return meshclean.CleanOptions(
+        merge_duplicate_vertices=config.merge_duplicate_vertices, remove_duplicate_faces=config.remove_duplicate_faces,
+        remove_zero_area_faces=config.remove_zero_area_faces, repair_non_manifold_edges=config.repair_non_manifold_edges,
+        min_component_fraction=config.min_component_fraction, remove_unreferenced_vertices=True,
+        degenerate_height=config.degenerate_height, taubin_steps=config.taubin_steps,
+        taubin_lambda=config.taubin_lambda, taubin_mu=config.taubin_mu)
 
 
 def _check(config: Config) -> None:

@@ -25,11 +25,15 @@ def planted_defects():
         fan = np.nonzero((faces == original).any(axis=1))[0]
         rows = fan[: len(fan) // 2]
         faces[rows] = np.where(faces[rows] == original, copy, faces[rows])
-    # 5 unreferenced vertices, 4 duplicate faces (rotated corners), 3 zero-area faces.
+    # 5 unreferenced vertices, 4 duplicate faces (rotated corners), 3 zero-area faces (a corner
+    # on the midpoint of the opposite edge: distinct indices, so they survive a PLY round trip).
     vertices = np.concatenate([vertices, rng.normal(size=(5, 3)) * 0.01])
     duplicate_faces = np.roll(faces[:4], 1, axis=1)
     a, b = faces[100, 0], faces[100, 1]
-    zero_area = np.array([[a, b, a], [b, b, a], [a, a, a]])
+    donors = faces[[200, 300, 400]]
+    mids = len(vertices) + np.arange(3)
+    vertices = np.concatenate([vertices, 0.5 * (vertices[donors[:, 0]] + vertices[donors[:, 1]])])
+    zero_area = np.stack([donors[:, 0], donors[:, 1], mids], axis=1)
     # A fin on the edge (a, b): a third face on one edge (non-manifold).
     fin_tip = len(vertices)
     vertices = np.concatenate([vertices, [vertices[a] * 1.5]])

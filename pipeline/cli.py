@@ -182,14 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_optional_commands(commands) -> None:
-    """render / evaluate / synth, registered by their modules when present."""
-    for module_name in ("pipeline.render.cli", "pipeline.synth", "pipeline.evaluate"):
-        try:
-            module = __import__(module_name, fromlist=["add_command"])
-        except ModuleNotFoundError:
-            continue
-        if hasattr(module, "add_command"):
-            module.add_command(commands, _common)
+    """render / evaluate / report / synth / demo (pipeline/commands.py)."""
+    from .commands import add_commands
+
+    add_commands(commands, _common)
 
 
 def _configure_logging(args) -> None:

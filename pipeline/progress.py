@@ -18,9 +18,11 @@ class _LineProgress:
 
     def update(self, n: int = 1) -> None:
         self.done += n
-        while self.done / self.total >= self._next - 1e-9 and self._next <= 1.0 + 1e-9:
-            log.info("%s: %d%% (%d/%d)", self.desc, round(self._next * 100), self.done, self.total)
-            self._next += 0.1
+        if self.done / self.total >= self._next - 1e-9 and self._next <= 1.0 + 1e-9:
+            # one line per update, however many 10 % steps it crossed
+            log.info("%s: %d%% (%d/%d)", self.desc, min(100, int(100 * self.done / self.total)), self.done, self.total)
+            while self.done / self.total >= self._next - 1e-9:
+                self._next += 0.1
 
     def set_postfix_str(self, text: str) -> None:
         pass

@@ -141,8 +141,9 @@ def _evaluation_section(evaluation_dir: Path, root: Path, pictures: Path) -> lis
            f"<p>Mean relighting error {_fmt(results.get('mean_relight_error'))}, mean PSNR {_fmt(results.get('mean_psnr'))} dB.</p>",
            f"<table><tr><th>shot</th><th>relighting error</th><th>PSNR</th></tr>{rows}</table>",
            "<p>photo | render | error</p>"]
-    for triplet in sorted(evaluation_dir.glob("*_side_by_side.png")):
-        copy = pictures / triplet.name
-        shutil.copy(triplet, copy)
-        out.append(f'<img src="report/{html.escape(triplet.name)}" class="triplet">')
+    for shot in shots:
+        triplet = evaluation_dir / shot["compare"]
+        if triplet.is_file():
+            shutil.copy(triplet, pictures / triplet.name)
+            out.append(f'<img src="report/{html.escape(triplet.name)}" class="triplet">')
     return out

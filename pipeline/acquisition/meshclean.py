@@ -59,8 +59,12 @@ def _counts(meshset) -> tuple[int, int]:
 
 def _edge_faces(faces: np.ndarray):
     """Undirected edges of every face: ``edge id (nf, 3)`` and the face count of each edge id."""
-    edges = np.sort(np.stack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], axis=1), axis=2)
-    _, ids, counts = np.unique(edges.reshape(-1, 2), axis=0, return_inverse=True, return_counts=True)
+    faces = np.asarray(faces, dtype=np.int64)
+    first = faces[:, [0, 1, 2]]
+    second = faces[:, [1, 2, 0]]
+    # One int64 key per undirected edge: 1-D unique is ~10x faster than unique over rows.
+    keys = np.minimum(first, second) * (int(faces.max(initial=0)) + 1) + np.maximum(first, second)
+    _, ids, counts = np.unique(keys.ravel(), return_inverse=True, return_counts=True)
     return ids.reshape(-1, 3), counts
 
 
@@ -78,21 +82,22 @@ def loose_non_manifold_faces(faces: np.ndarray, rounds: int = 10) -> np.ndarray:
 
     Returns
     -------
-    (nf,) bool, True for the faces to remove.
+    drop : (nf,) bool, True for the faces to remove.
+    resolved : bool, no non-manifold edge is left once they are removed.
     """
     drop = np.zeros(len(faces), dtype=bool)
     for _ in range(rounds):
         keep = np.nonzero(~drop)[0]
         ids, counts = _edge_faces(faces[keep])
         if counts.max(initial=0) <= 2:
-            break
+            return drop, True
         looseness = (counts[ids] == 1).sum(axis=1)
         for edge in np.nonzero(counts > 2)[0]:
             local = np.nonzero((ids == edge).any(axis=1))[0]
             # Loosest first; among equals the later face (appended geometry) goes first.
             order = local[np.lexsort((-local, -looseness[local]))]
             drop[keep[order[: len(order) - 2]]] = True
-    return drop
+    return drop, _edge_faces(faces[~drop])[1].max(initial=0) <= 2
 
 
 def degenerate_faces(vertices: np.ndarray, faces: np.ndarray, height: float = 1e-5) -> np.ndarray:
@@ -126,10 +131,11 @@ def _repair_non_manifold_edges(meshset):
     mesh = meshset.current_mesh()
     vertices = np.asarray(mesh.vertex_matrix(), dtype=np.float64)
     faces = np.asarray(mesh.face_matrix(), dtype=np.int32)
-    drop = loose_non_manifold_faces(faces)
+    drop, resolved = loose_non_manifold_faces(faces)
     if drop.any():
         meshset = _meshset(vertices, faces[~drop])
-    meshset.meshing_repair_non_manifold_edges()
+    if not resolved:
+        meshset.meshing_repair_non_manifold_edges()
     return meshset
 
 

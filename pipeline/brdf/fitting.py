@@ -329,17 +329,20 @@ def make_feasible(params) -> np.ndarray:
     return p
 
 
-def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7, scale=None):
+def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7, hessian=None):
     """Minimise ``objective(params) -> (value, grad)`` over m BRDFs with nlopt LD_SLSQP.
 
     Parameters
     ----------
     objective : callable, params (m, 3, P) float64 -> (float, (m, 3, P) gradient)
     params0 : (m, 3, P) start (made feasible first)
-    scale : (m, 3, P) or None, diagonal preconditioner in internal coordinates: the optimiser
-        works on ``y = x * scale`` (boxes stay boxes). With ``scale = sqrt(diag(H))`` of the
-        Gauss-Newton matrix every variable has unit curvature, which spares SLSQP's BFGS most
-        of its iterations (a lobe height at N = 200 is ~1000x as sensitive as rho_d).
+    hessian : (n, n) or None, n = m 3 P: an approximate Hessian of the objective in internal
+        coordinates (log N), e.g. Gauss-Newton ``2 J^T M J``. The optimiser then works on
+        whitened variables ``y`` with ``x = x0 + L^-T y``, ``H = L L^T``: the objective's
+        curvature is ~identity there, so SLSQP's BFGS (which starts from identity) takes
+        Gauss-Newton-like steps from the first iteration instead of spending dozens of
+        evaluations learning the strongly correlated (Cxy, Cz, N) curvature. The box bounds
+        become linear inequality constraints in y.
 
     Returns
     -------
@@ -349,73 +352,96 @@ def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7
     """
     p0 = make_feasible(params0)
     shape = p0.shape
-    lb, ub = _internal_bounds(shape)
-    sc = np.ones(p0.size) if scale is None else np.asarray(scale, dtype=np.float64).ravel()
-    x0 = np.clip(_to_internal(p0), lb, ub).ravel()
-    lb, ub = lb.ravel() * sc, ub.ravel() * sc
-    y0 = x0 * sc
-    best = {"x": y0.copy(), "f": math.inf, "n": 0}
-    scale = {"s": None}
+    n = p0.size
+    lb, ub = (b.ravel() for b in _internal_bounds(shape))
+    x0 = np.clip(_to_internal(p0).ravel(), lb, ub)
+    val0, _ = objective(_from_internal(x0.reshape(shape)))
+    fscale = 1.0 / max(val0, 1e-300)  # O(1) objective: SLSQP's tolerances like that
+    if hessian is None:
+        amat = None
+    else:
+        h = np.asarray(hessian, dtype=np.float64) * fscale
+        h = 0.5 * (h + h.T)
+        ridge = 1e-8 * max(float(np.trace(h)) / n, 1e-300)
+        try:
+            chol = np.linalg.cholesky(h + ridge * np.eye(n))
+            amat = np.linalg.solve(chol.T, np.eye(n))  # L^-T
+        except np.linalg.LinAlgError:
+            amat = None
+    best = {"y": np.zeros(n), "f": val0, "n": 1}
+
+    def to_x(y):
+        return x0 + (amat @ y if amat is not None else y)
 
     def feasible(p):
         g, _ = lf.energy_constraint(p.reshape((-1,) + shape[-2:]), log_n=True)
         return bool(np.all(g <= 1e-7))
 
     def f(y, grad):
-        x = y / sc
+        x = to_x(y)
         p = _from_internal(x.reshape(shape))
         val, g = objective(p)
-        if scale["s"] is None:  # O(1) objective: SLSQP's tolerances and line search like that
-            scale["s"] = 1.0 / max(val, 1e-300)
         best["n"] += 1
-        if val < best["f"] and np.all(np.isfinite(g)) and feasible(p):
-            best["f"], best["x"] = val, y.copy()
+        if val < best["f"] and np.all(np.isfinite(g)) and feasible(p) and np.all(x >= lb - 1e-9) \
+                and np.all(x <= ub + 1e-9):
+            best["f"], best["y"] = val, y.copy()
         if grad.size:
             gi = np.array(g, dtype=np.float64)
             gi[..., 3::3] *= p[..., 3::3]  # d/d log N = N d/dN
-            grad[:] = gi.ravel() * (scale["s"] / sc)
-        return float(val * scale["s"])
+            gi = gi.ravel() * fscale
+            grad[:] = amat.T @ gi if amat is not None else gi
+        return float(val * fscale)
 
     def cons(result, y, grad):
-        p = _from_internal((y / sc).reshape(shape)).reshape((-1,) + shape[-2:])
+        x = to_x(y)
+        p = _from_internal(x.reshape(shape)).reshape((-1,) + shape[-2:])
         g, dg = lf.energy_constraint(p, log_n=True)
-        result[:] = g
+        if amat is None:
+            result[:] = g
+            if grad.size:
+                grad[:] = dg
+            return
+        result[:] = np.concatenate([g, x - ub, lb - x])
         if grad.size:
-            grad[:] = dg / sc[None, :]
+            grad[:] = np.concatenate([dg @ amat, amat, -amat])
 
-    opt = nlopt.opt(nlopt.LD_SLSQP, x0.size)
-    opt.set_lower_bounds(lb)
-    opt.set_upper_bounds(ub)
-    opt.set_min_objective(f)
-    ncons = int(np.prod(shape[:-1])) * ((shape[-1] - 1) // 3) * 2
+    opt = nlopt.opt(nlopt.LD_SLSQP, n)
+    if amat is None:
+        opt.set_lower_bounds(lb - x0)
+        opt.set_upper_bounds(ub - x0)
+    ncons = int(np.prod(shape[:-1])) * ((shape[-1] - 1) // 3) * 2 + (0 if amat is None else 2 * n)
     if ncons:
         opt.add_inequality_mconstraint(cons, np.full(ncons, 1e-9))
+    opt.set_min_objective(f)
     opt.set_ftol_rel(ftol_rel)
     opt.set_xtol_rel(xtol_rel)
     opt.set_maxeval(int(maxeval))
+    if amat is None:  # plain coordinates: y = x - x0 (so both paths share to_x)
+        pass
     try:
-        opt.optimize(np.clip(y0, lb, ub))
+        opt.optimize(np.zeros(n))
     except (nlopt.RoundoffLimited, ValueError, RuntimeError):
         pass  # SLSQP gives up at round-off; the best feasible point seen is still valid
-    if not math.isfinite(best["f"]):
-        val, _ = objective(_from_internal(x0.reshape(shape)))
-        best["f"] = val
-    return _from_internal((best["x"] / sc).reshape(shape)), float(best["f"]), best["n"]
+    return _from_internal(to_x(best["y"]).reshape(shape)), float(best["f"]), best["n"]
 
 
-def gn_scale(params, offsets, u, v, r, sel, intensity_weight=DEFAULT_INTENSITY_WEIGHT):
-    """Diagonal preconditioner ``sqrt(diag(H))`` in internal (log N) coordinates, (3, P).
+def gn_hessian(params, offsets, u, v, r, sel, intensity_weight=DEFAULT_INTENSITY_WEIGHT):
+    """Gauss-Newton Hessian ``2 D J^T M J D`` of the SSE in internal coordinates (D: dx/dlogN).
 
-    Normalised to a median of 1 and floored at 1e-3 of it, so that parameters the data do not
-    constrain (a zero lobe) keep a finite scale.
+    Parameters
+    ----------
+    params : (3, P)
+
+    Returns
+    -------
+    h : (3P, 3P) float64
     """
     p = make_feasible(params)
     h, _, _, _ = _gn_kernel(p, sel, offsets, u, v, r, error_matrix(intensity_weight))
     d = np.ones_like(p)
     d[:, 3::3] = p[:, 3::3]
-    diag = np.sqrt(np.maximum(np.diag(h).reshape(p.shape), 0.0)) * d
-    med = np.median(diag[diag > 0]) if np.any(diag > 0) else 1.0
-    return np.maximum(diag / med, 1e-3)
+    d = d.ravel()
+    return 2.0 * h * np.outer(d, d)
 
 
 # --------------------------------------------------------------------------- single-BRDF fits
@@ -469,7 +495,7 @@ def initial_guesses(offsets, u, v, r, sel, lobes: int = 1, max_rows: int = 200_0
 
 def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
              intensity_weight: float = DEFAULT_INTENSITY_WEIGHT, maxeval: int = 200,
-             start_evals: int = 25, seed: int = 0) -> BrdfFit:
+             start_evals: int = 25, seed: int = 0, precondition: bool = True) -> BrdfFit:
     """Fit one Lafortune BRDF to the samples of the lumitexels ``sel`` (seed 5.2).
 
     Parameters
@@ -480,6 +506,8 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
     init : (3, P) or list of (3, P) starts; None = :func:`initial_guesses`. With several
         starts each is run for ``start_evals`` evaluations, then the best continues.
     maxeval : int, evaluations of the final run
+    precondition : bool, whiten with the Gauss-Newton Hessian at the start (see
+        :func:`minimize_brdfs`)
 
     Returns
     -------
@@ -505,8 +533,8 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
         return BrdfFit(params=make_feasible(starts[0]), error=0.0, samples=0, evaluations=0)
 
     def run(start, budget):
-        # (gn_scale preconditioning was measured: no fewer evaluations, so unscaled)
-        return minimize_brdfs(objective, start[None], maxeval=budget)
+        h = gn_hessian(start, offsets, u, v, r, sel, intensity_weight) if precondition else None
+        return minimize_brdfs(objective, start[None], maxeval=budget, hessian=h)
 
     if len(starts) > 1:
         trials = []

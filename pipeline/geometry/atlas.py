@@ -164,6 +164,11 @@ def _round_st(uv: np.ndarray) -> np.ndarray:
     return np.asarray(uv, dtype=np.float32).astype(np.float64)
 
 
+#: Fraction of an xatlas atlas covered by charts (0.55-0.65 on the shared meshes); a low guess
+#: keeps a predicted-to-fit atlas inside the cap.
+TYPICAL_UTILISATION = 0.52
+
+
 def xatlas_atlas(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, texels_per_unit: float,
                  max_size: int, padding: int = 4, max_boundary: float = 0.5) -> Atlas:
     """Charts and packs the mesh with xatlas at a uniform texel density.
@@ -201,9 +206,23 @@ def xatlas_atlas(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, t
         atlas.generate(charts, pack)
         return atlas
 
-    atlas = generate(texels_per_unit, 0)
-    if max(atlas.width, atlas.height) > max_size:
-        # tpu 0 with a resolution: xatlas picks the density that fills one atlas of that size.
+    tpu = float(texels_per_unit)
+    # Each generate call charts the mesh again (seconds on 80k faces): predict the packed side
+    # from the surface area and a typical utilisation so that a capped atlas packs once.
+    area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                                         vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1).sum()
+    predicted = tpu * math.sqrt(area / TYPICAL_UTILISATION)
+    if predicted > max_size:
+        tpu *= max_size / predicted
+    atlas = generate(tpu, 0)
+    for _ in range(4):
+        if max(atlas.width, atlas.height) <= max_size:
+            break
+        # The packed size scales about linearly with the density (gutters do not): shrink and
+        # repack. (xatlas' own fit, tpu 0 with a resolution, undershoots by half.)
+        tpu *= 0.98 * max_size / max(atlas.width, atlas.height)
+        atlas = generate(tpu, 0)
+    else:
         atlas = generate(0.0, max_size)
     if atlas.atlas_count != 1:
         raise ValueError(f"xatlas made {atlas.atlas_count} atlases; expected one")

@@ -9,8 +9,9 @@
    from this map. Texels no shot sees stay in the table with no samples.
 3. **Samples.** Shot by shot, every lumitexel is tested (batched Embree rays) for: facing both
    the light and the camera (``u_z, v_z > grazing_cos`` in the shading frame), projecting inside
-   the image, visible from the camera, lit (shadow ray; directional lights too), a finite and
-   unsaturated pixel footprint. The colour is the bilinear interpolation at the exact projection
+   the image, visible from the camera, a pixel footprint showing that same surface (no
+   silhouette or occlusion edge: a per-shot depth buffer), lit (shadow ray; directional lights
+   too), a finite and unsaturated pixel footprint. The colour is the bilinear interpolation at the exact projection
    (COLMAP pixels, centres at +0.5) and is turned into the reflected quantity of the manifest's
    radiometry, ``r = pixel / (exposure * intensity / d^2) = f_r(u, v) u_z`` (d = 1 for a
    directional light).
@@ -39,6 +40,7 @@ from .. import conventions, usdio
 from ..geometry import atlas as atlases
 from ..geometry.mesh import face_normals, interpolate, load_mesh
 from ..geometry.raycast import RayCaster
+from ..geometry.sampling import depth_buffer, footprint_on_surface
 from ..imageio import read_linear
 from ..progress import progress
 
@@ -48,7 +50,7 @@ VERSION = 1
 log = logging.getLogger("svbrdf")
 
 #: Rejection reasons, in the order a sample is tested (it is counted under the first that fails).
-REASONS = ("backfacing", "outside_image", "not_visible", "shadowed", "nonfinite", "saturated")
+REASONS = ("backfacing", "outside_image", "not_visible", "silhouette", "shadowed", "nonfinite", "saturated")
 #: Lookup status codes of :func:`bilinear_lookup`.
 OK, OUTSIDE, NONFINITE, SATURATED = 0, 1, 2, 3
 
@@ -76,6 +78,11 @@ class Config:
     grazing_cos: float = 0.05
     """Grazing cut-off: a sample needs ``u_z`` and ``v_z`` (cosines to the shading normal) above
     this. Near-grazing pixels mix surface and background and their foreshortening is extreme."""
+
+    edge_tolerance: float = 0.01
+    """Silhouette / occlusion-edge cut: the 2x2 bilinear footprint must show the sample's own
+    surface (a per-shot depth buffer within this relative depth difference); else background or
+    an occluder is mixed into the colour. 0 disables the test."""
 
     footprint: int = 2
     """Saturation neighbourhood of a lookup: 2 (the bilinear 2x2) or 3 (3x3 around the pixel)."""
@@ -244,7 +251,8 @@ def reflected(pixel: np.ndarray, exposure: float, intensity: np.ndarray, falloff
 
 
 def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, caster: RayCaster,
-                grazing_cos: float = 0.05, footprint: int = 2, chunk: int = 1_000_000) -> ShotSamples:
+                grazing_cos: float = 0.05, footprint: int = 2, chunk: int = 1_000_000,
+                zbuf: np.ndarray | None = None, edge_tolerance: float = 0.01) -> ShotSamples:
     """The samples one shot gives every lumitexel (seed section 4).
 
     Parameters
@@ -253,7 +261,9 @@ def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, 
     shot : ``pipeline.manifest.Shot`` (camera, light, exposure).
     image, clipped : from :func:`pipeline.imageio.read_linear`.
     caster : ray caster of the mesh.
-    grazing_cos, footprint, chunk : see :class:`Config`.
+    grazing_cos, footprint, chunk, edge_tolerance : see :class:`Config`.
+    zbuf : (h, w) optional depth buffer of the shot (:func:`pipeline.geometry.sampling.depth_buffer`);
+        without it the silhouette test is skipped.
 
     Returns
     -------
@@ -287,14 +297,20 @@ def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, 
         values, status = bilinear_lookup(image, clipped, pixels, footprint)
         keep = status != OUTSIDE
         rejected["outside_image"] += int((~keep).sum())
-        index, to_light, falloff, distance, incoming, values, status = (
-            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status))
+        index, to_light, falloff, distance, incoming, values, status, pixels, depth = (
+            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status, pixels, depth))
 
         geometric = surface.geometric[start:stop]
         keep = caster.visible_from(points[index], eye, geometric[index])
         rejected["not_visible"] += int((~keep).sum())
-        index, to_light, falloff, distance, incoming, values, status = (
-            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status))
+        index, to_light, falloff, distance, incoming, values, status, pixels, depth = (
+            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status, pixels, depth))
+
+        if zbuf is not None and edge_tolerance > 0:
+            keep = footprint_on_surface(zbuf, pixels, depth, edge_tolerance)
+            rejected["silhouette"] += int((~keep).sum())
+            index, to_light, falloff, distance, incoming, values, status = (
+                a[keep] for a in (index, to_light, falloff, distance, incoming, values, status))
 
         keep = caster.lit_by(points[index], to_light, distance, geometric[index])
         rejected["shadowed"] += int((~keep).sum())
@@ -468,9 +484,10 @@ def run(ctx, config: Config) -> dict:
     with progress(len(shots), "lumitexels: shots") as bar:
         for shot in shots:
             image, clipped = read_linear(shot.image, settings["color_space"], settings["saturation"])
+            zbuf = depth_buffer(mesh.vertices, mesh.faces, shot.camera) if config.edge_tolerance > 0 else None
             samples = sample_shot(surface, shot, image, clipped, caster, config.grazing_cos, config.footprint,
-                                  config.chunk)
-            del image, clipped
+                                  config.chunk, zbuf, config.edge_tolerance)
+            del image, clipped, zbuf
             for reason, n in samples.rejected.items():
                 rejected[reason] += n
             shot_files.append({name: _save(spill, f"{shot.name}_{name}", getattr(samples, name))

@@ -14,7 +14,7 @@ from pipeline.stages import meshprep
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "acquisition"))
 from test_meshclean import edge_face_counts, planted_defects  # noqa: E402
 
-SIZE, FOCAL = 384, 600.0
+SIZE, FOCAL = 256, 400.0
 
 
 def capture_of(tmp_path, vertices, faces, shots=6):
@@ -26,10 +26,11 @@ def capture_of(tmp_path, vertices, faces, shots=6):
     return scenes.ingest(scenes.write_manifest(tmp_path, "prep", "mesh.ply", entries), tmp_path / "out")
 
 
-def full_silhouette(vertices, faces, camera):
+def full_silhouette(caster, camera):
+    """Coverage at the shot's full resolution (independent of the stage's reduced-size check)."""
     pixels = conventions.pixel_centres(camera.width, camera.height).reshape(-1, 2)
     origins, directions = conventions.camera_rays(pixels, camera.K, camera.world_to_camera)
-    return RayCaster(vertices, faces).intersect(origins, directions).hit
+    return caster.intersect(origins, directions).hit
 
 
 def test_clean_mesh_stays_bit_identical(tmp_path):
@@ -71,9 +72,9 @@ def test_decimation_500k_to_50k_keeps_every_silhouette(tmp_path):
     mesh = usdio.read_mesh(stage)
     assert abs(len(mesh.faces) - 50_000) <= 1000 and figures["faces_before"] == 500_000
     ious = []
+    original, decimated = RayCaster(vertices, faces), RayCaster(mesh.vertices, mesh.faces)
     for shot in usdio.read_shots(stage):
-        before = full_silhouette(vertices, faces, shot.camera)
-        after = full_silhouette(mesh.vertices, mesh.faces, shot.camera)
+        before, after = full_silhouette(original, shot.camera), full_silhouette(decimated, shot.camera)
         ious.append((before & after).sum() / (before | after).sum())
     print("silhouette IoU per shot", np.round(ious, 5), "stage check", figures["min_silhouette_iou"])
     assert min(ious) >= 0.98 and figures["min_silhouette_iou"] >= 0.98

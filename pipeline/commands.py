@@ -1,0 +1,188 @@
+"""The ``svbrdf`` commands beyond the stages: render, evaluate, synth, report and demo.
+
+Thin: each parses its options and calls one library function.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from .configs import add_config_options, config_from_args
+
+log = logging.getLogger("svbrdf")
+
+
+def _asset_file(path: Path) -> Path:
+    """An object folder ``OUT/<name>`` or its ``<name>.usda``/``.usdz`` -> the USD file."""
+    path = Path(path)
+    if path.is_dir():
+        candidate = path / f"{path.name}.usda"
+        if not candidate.is_file():
+            raise FileNotFoundError(f"{path}: no {candidate.name}; pass the asset's USD file")
+        return candidate
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: asset not found")
+    return path
+
+
+# --------------------------------------------------------------------------- render
+def _parse_light(text: str, intensity: str | None):
+    """``point:x,y,z`` or ``directional:x,y,z`` (+ ``--intensity r,g,b``) -> Light."""
+    from .manifest import Light
+
+    kind, _, values = text.partition(":")
+    numbers = np.array([float(x) for x in values.split(",")])
+    if kind not in ("point", "directional") or numbers.shape != (3,):
+        raise ValueError(f"--light: expected point:x,y,z or directional:x,y,z, got {text!r}")
+    power = np.array([float(x) for x in intensity.split(",")]) if intensity else np.ones(3)
+    if power.shape == (1,):
+        power = np.repeat(power, 3)
+    if kind == "point":
+        return Light("point", power, position=numbers)
+    return Light("directional", power, direction=numbers / np.linalg.norm(numbers))
+
+
+def _camera_and_light(args):
+    """From ``--manifest M --shot N`` (that shot's camera and light), then ``--light`` overrides."""
+    from .manifest import load_manifest, parse_manifest
+
+    if args.manifest is None:
+        raise ValueError("render: give --manifest FILE --shot N (a camera of a manifest v1)")
+    capture = load_manifest(args.manifest, check_images=False)
+    if not 0 <= args.shot < len(capture.shots):
+        raise ValueError(f"{capture.path}: --shot {args.shot} out of range (0..{len(capture.shots) - 1})")
+    shot = capture.shots[args.shot]
+    light = _parse_light(args.light, args.intensity) if args.light else shot.light
+    return shot.camera, light
+
+
+def _render(args) -> int:
+    from .imageio import write_image
+    from .render.renderer import render
+
+    camera, light = _camera_and_light(args)
+    result = render(_asset_file(args.asset), camera, light, supersampling=args.supersampling)
+    write_image(args.output, result.image, "float")
+    print(f"wrote {args.output} ({camera.width}x{camera.height}, {result.rays} rays, {result.seconds:.1f} s)")
+    return 0
+
+
+# --------------------------------------------------------------------------- evaluate / report
+def _evaluate(args) -> int:
+    from .evaluate import evaluate_asset
+
+    result = evaluate_asset(_asset_file(args.asset), args.heldout, args.output, supersampling=args.supersampling,
+                            progress=not args.quiet if hasattr(args, "quiet") else True)
+    for shot in result["shots"]:
+        print(f"{shot['shot']}: relighting error {shot['relight_error']:.4f}, PSNR {shot['psnr']:.1f} dB")
+    print(f"mean relighting error {result['mean_relight_error']:.4f}  ({Path(args.output) / 'evaluate.json'})")
+    return 0
+
+
+def _report(args) -> int:
+    from .report import write_report
+
+    print(f"wrote {write_report(args.object, args.evaluation)}")
+    return 0
+
+
+# --------------------------------------------------------------------------- synth
+def _synth(args) -> int:
+    from .synth import SynthConfig, write_capture
+
+    config = config_from_args(SynthConfig, args)
+    config.validate()
+    manifest = write_capture(args.folder, config)
+    print(f"wrote {manifest}" + (f" and {manifest.parent / 'heldout.json'}" if config.heldout else ""))
+    return 0
+
+
+# --------------------------------------------------------------------------- demo
+def run_demo(out: Path, force: bool = False, synth_config=None, materials: int | None = None) -> dict:
+    """The main job, end to end, on a capture made here: synth -> run -> evaluate -> report.
+
+    Returns
+    -------
+    dict with ``asset``, ``report``, ``evaluation`` paths and the figures.
+    """
+    from .cli import main as cli_main
+    from .evaluate import evaluate_asset
+    from .report import write_report
+    from .synth import SynthConfig, write_capture
+
+    out = Path(out).resolve()
+    config = synth_config or SynthConfig(shape="blob", shots=20, heldout=4, width=192, height=192, materials=3)
+    capture_dir = out / "capture"
+    manifest = capture_dir / "capture.json"
+    if force or not manifest.is_file():
+        log.info("demo: writing a synthetic capture to %s", capture_dir)
+        manifest = write_capture(capture_dir, config)
+    argv = ["run", str(manifest), "-o", str(out / "assets")]
+    if materials:
+        argv += ["--fit-materials", str(materials)]
+    if force:
+        argv.append("--force")
+    if cli_main(argv) != 0:
+        raise RuntimeError("demo: the pipeline failed (see above)")
+    name = json.loads(manifest.read_text())["name"]
+    asset = out / "assets" / name / f"{name}.usda"
+    evaluation = evaluate_asset(asset, capture_dir / "heldout.json", out / "evaluation")
+    report = write_report(asset.parent, out / "evaluation")
+    return {"asset": asset, "report": report, "evaluation": out / "evaluation" / "evaluate.json",
+            "mean_relight_error": evaluation["mean_relight_error"]}
+
+
+def _demo(args) -> int:
+    result = run_demo(args.output, force=args.force, materials=args.materials)
+    print(f"\nasset:       {result['asset']}")
+    print(f"report:      {result['report']}")
+    print(f"evaluation:  {result['evaluation']}  (mean relighting error {result['mean_relight_error']:.4f})")
+    return 0
+
+
+# --------------------------------------------------------------------------- registration
+def add_commands(commands, common) -> None:
+    """Register render, evaluate, report, synth and demo on the ``svbrdf`` parser."""
+    from .synth import SynthConfig
+
+    sub = commands.add_parser("render", help="render an asset under a camera and light (linear EXR)")
+    sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
+    sub.add_argument("--manifest", type=Path, help="a manifest v1 whose shot gives the camera (and light)")
+    sub.add_argument("--shot", type=int, default=0, help="shot index in --manifest (default 0)")
+    sub.add_argument("--light", help="override the light: point:x,y,z or directional:x,y,z (towards the light)")
+    sub.add_argument("--intensity", help="light intensity r,g,b (or one number) with --light (default 1)")
+    sub.add_argument("--supersampling", type=int, default=2, help="k x k samples per pixel (default 2)")
+    sub.add_argument("-o", "--output", type=Path, default=Path("render.exr"), help="output EXR (default render.exr)")
+    common(sub)
+    sub.set_defaults(handler=_render)
+
+    sub = commands.add_parser("evaluate", help="relight an asset under every shot of a manifest and compare")
+    sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
+    sub.add_argument("heldout", type=Path, help="manifest v1 of the photographs to reproduce")
+    sub.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    sub.add_argument("--supersampling", type=int, default=2, help="k x k samples per pixel (default 2)")
+    common(sub)
+    sub.set_defaults(handler=_evaluate)
+
+    sub = commands.add_parser("report", help="write OUT/<name>/report.html (figures, maps, relighting)")
+    sub.add_argument("object", type=Path, help="object folder OUT/<name>")
+    sub.add_argument("--evaluation", type=Path, help="an evaluate output folder to include")
+    common(sub)
+    sub.set_defaults(handler=_report)
+
+    sub = commands.add_parser("synth", help="write a synthetic capture (manifest v1) with known truth")
+    sub.add_argument("folder", type=Path, help="output capture folder")
+    common(sub)
+    add_config_options(sub, SynthConfig)
+    sub.set_defaults(handler=_synth)
+
+    sub = commands.add_parser("demo", help="the main job on a synthetic capture: synth -> run -> evaluate -> report")
+    sub.add_argument("output", type=Path, nargs="?", default=Path("out"), help="output folder (default out)")
+    sub.add_argument("--force", action="store_true", help="redo everything")
+    sub.add_argument("--materials", type=int, default=None, help="|M| for the fit (default: automatic)")
+    common(sub)
+    sub.set_defaults(handler=_demo)

@@ -8,7 +8,7 @@ Target on a 2-core machine: <= 60 s and <= 4 GB.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_lumitexels.py [--scale 4] [--density 1.0] [--cache DIR]
+    .venv/bin/python benchmarks/bench_lumitexels.py [--scale 4] [--density 1.0] [--depth-visibility] [--cache DIR]
 """
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def make_capture(folder: Path, scale: int) -> Path:
     return manifest
 
 
-def measure(manifest: Path, out: Path, density: float) -> dict:
+def measure(manifest: Path, out: Path, density: float, depth_visibility: bool = False) -> dict:
     """Ingest and run the lumitexel stage; figures, time and peak memory of this process."""
     import pipeline  # noqa: F401
     from pipeline.runner import ObjectFolder, run_stage
@@ -63,7 +63,7 @@ def measure(manifest: Path, out: Path, density: float) -> dict:
     run_stage(folder, "capture", capture.Config(manifest=manifest), metrics=(1.0, "Z"))
     run_stage(folder, "mesh")
     start = time.perf_counter()
-    result = run_stage(folder, "lumitexels", lumitexels.Config(density=density), force=True)
+    result = run_stage(folder, "lumitexels", lumitexels.Config(density=density, depth_visibility=depth_visibility), force=True)
     seconds = time.perf_counter() - start
     figures = result["figures"]
     return {"seconds": round(seconds, 2), "lumitexels": figures["lumitexels"], "samples": figures["samples"],
@@ -78,11 +78,13 @@ def main(argv=None) -> int:
     parser.add_argument("--scale", type=int, default=4, help="image upsampling factor (4: 2048 x 2048)")
     parser.add_argument("--density", type=float, default=1.0, help="lumitexels Config.density")
     parser.add_argument("--cache", type=Path, default=Path("/tmp/svbrdf-bench-lumitexels"))
+    parser.add_argument("--depth-visibility", action="store_true",
+                        help="lumitexels Config.depth_visibility (visibility rays only where the depth buffer doubts)")
     parser.add_argument("--measure", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     capture_dir = args.cache / f"capture_x{args.scale}"
     if args.measure:
-        print(json.dumps(measure(capture_dir / "capture.json", args.cache / "out", args.density)))
+        print(json.dumps(measure(capture_dir / "capture.json", args.cache / "out", args.density, args.depth_visibility)))
         return 0
     if not BLOB.is_dir():
         print(f"{BLOB} not found", file=sys.stderr)
@@ -92,7 +94,8 @@ def main(argv=None) -> int:
     print(f"capture ready ({time.perf_counter() - start:.1f} s): {capture_dir}")
     # A fresh process, so the peak memory is the stage's, not the capture generation's.
     child = subprocess.run([sys.executable, __file__, "--measure", "--scale", str(args.scale),
-                            "--density", str(args.density), "--cache", str(args.cache)],
+                            "--density", str(args.density), "--cache", str(args.cache)]
+                           + (["--depth-visibility"] if args.depth_visibility else []),
                            capture_output=True, text=True)
     if child.returncode:
         print(child.stderr, file=sys.stderr)

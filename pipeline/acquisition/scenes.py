@@ -215,3 +215,139 @@ def write_brackets(folder: str | Path, stem: str, radiance: np.ndarray, exposure
         imageio.write_image(folder / name, codes, dtype="uint8" if bits == 8 else "uint16")
         items.append({"image": name, "exposure": float(exposure)})
     return items
+
+
+# --------------------------------------------------------------------------- light calibration
+def _subpixel_rays(camera, supersampling: int):
+    """Rays through ``k x k`` stratified points of every pixel: origins, directions ``(h*w*k*k, 3)``."""
+    k = supersampling
+    offsets = (np.arange(k) + 0.5) / k
+    ou, ov = np.meshgrid(offsets, offsets)
+    corners = conventions.pixel_centres(camera.width, camera.height).reshape(-1, 1, 2) - 0.5
+    pixels = (corners + np.stack([ou.ravel(), ov.ravel()], 1)[None]).reshape(-1, 2)
+    return conventions.camera_rays(pixels, camera.K, camera.world_to_camera, camera.distortion)
+
+
+def render_mirror_spheres(camera, spheres, light_position, light_radius: float, radiance: float = 50.0,
+                          reflectance: float = 0.9, supersampling: int = 8) -> np.ndarray:
+    """Mirror spheres in a dark room lit by a small spherical lamp: ``(h, w, 3) float32``.
+
+    A pixel is the mean over ``k x k`` sub-pixel rays of ``reflectance * radiance`` where the ray,
+    reflected by the first sphere it meets, hits the lamp (a sphere of ``light_radius`` at
+    ``light_position``), and ``radiance`` where it sees the lamp directly.
+
+    Parameters
+    ----------
+    spheres : list of ``(centre (3,), radius)``.
+    """
+    from .lights import reflect, sphere_hits
+
+    origins, directions = _subpixel_rays(camera, supersampling)
+    nearest = np.full(len(origins), np.inf)
+    normal = np.zeros_like(origins)
+    for centre, radius in spheres:
+        hit, t = sphere_hits(origins, directions, centre, radius)
+        closer = hit & (t < nearest)
+        nearest[closer] = t[closer]
+        normal[closer] = (origins[closer] + t[closer, None] * directions[closer] - np.asarray(centre)) / radius
+    value = np.zeros(len(origins))
+    lamp_hit, lamp_t = sphere_hits(origins, directions, light_position, light_radius)
+    value[lamp_hit & (lamp_t < nearest)] = radiance
+    on_sphere = np.isfinite(nearest)
+    points = origins[on_sphere] + nearest[on_sphere, None] * directions[on_sphere]
+    bounced = reflect(directions[on_sphere], normal[on_sphere])
+    seen, _ = sphere_hits(points + 1e-9 * bounced, bounced, light_position, light_radius)
+    value[np.nonzero(on_sphere)[0][seen]] = reflectance * radiance
+    k2 = supersampling * supersampling
+    image = value.reshape(camera.height, camera.width, k2).mean(axis=2)
+    return np.repeat(image[..., None], 3, axis=2).astype(np.float32)
+
+
+def render_grey_card(camera, centre, normal, half_size: float, albedo, light, exposure: float = 1.0) -> np.ndarray:
+    """A square Lambertian card (``f_r = albedo / pi``) in a dark room: ``(h, w, 3) float32``.
+
+    The card's in-plane axes come from :func:`pipeline.conventions.shading_frames` of its normal.
+    """
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    frame = conventions.shading_frames(normal[None])[0]
+    pixels = conventions.pixel_centres(camera.width, camera.height).reshape(-1, 2)
+    origins, directions = conventions.camera_rays(pixels, camera.K, camera.world_to_camera, camera.distortion)
+    t = ((np.asarray(centre, float) - origins) @ normal) / (directions @ normal)
+    points = origins + t[:, None] * directions
+    local = (points - np.asarray(centre, float)) @ frame[:2].T
+    on_card = (t > 0) & (np.abs(local) <= half_size).all(axis=1)
+    to_light, falloff, _ = conventions.incident_light(points, light.position if light.kind == "point" else None,
+                                                      light.direction if light.kind != "point" else None)
+    shading = np.maximum(to_light @ normal, 0.0) * falloff
+    value = exposure * shading[:, None] * np.asarray(albedo, float)[None, :] / np.pi * light.intensity[None, :]
+    value[~on_card] = 0.0
+    return value.reshape(camera.height, camera.width, 3).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- textured renders (pose refinement)
+def noise_albedo(points: np.ndarray, seed: int = 0, waves: int = 48, shortest: float = 0.003,
+                 longest: float = 0.02) -> np.ndarray:
+    """A high-frequency procedural albedo on 3D points: ``(n,) float64`` in about [0.05, 0.95].
+
+    A sum of ``waves`` plane waves with random directions, phases and wavelengths between
+    ``shortest`` and ``longest`` (world units), squashed by tanh: blotches at many scales, no
+    repetition, which SIFT finds keypoints in from every view.
+    """
+    rng = np.random.default_rng(seed)
+    directions = rng.normal(size=(waves, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    wavelengths = np.exp(rng.uniform(np.log(shortest), np.log(longest), waves))
+    frequencies = directions * (2 * np.pi / wavelengths)[:, None]
+    phases = rng.uniform(0, 2 * np.pi, waves)
+    total = np.zeros(len(points))
+    for k in range(waves):  # a loop over waves keeps memory at (n,), not (n, waves)
+        total += np.sin(points @ frequencies[k] + phases[k])
+    return 0.5 + 0.45 * np.tanh(1.5 * total / np.sqrt(waves / 2))
+
+
+def render_textured(caster, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, camera, light,
+                    seed: int = 0, supersampling: int = 3) -> np.ndarray:
+    """A Lambertian object with :func:`noise_albedo` under a point light: ``(h, w, 3) float32``.
+
+    ``pixel = (albedo / pi) * I * max(cos, 0) / d^2`` averaged over ``k x k`` sub-pixel rays
+    (the manifest's convention, no shadows: the test objects are convex or nearly so).
+    """
+    from ..geometry.mesh import interpolate
+
+    origins, directions = _subpixel_rays(camera, supersampling)
+    hits = caster.intersect(origins, directions)
+    value = np.zeros((len(origins), 3))
+    where = np.nonzero(hits.hit)[0]
+    points = origins[where] + hits.distance[where, None] * directions[where]
+    shading_normals = interpolate(normals, faces, hits.face[where], hits.bary[where])
+    shading_normals /= np.linalg.norm(shading_normals, axis=1, keepdims=True)
+    to_light, falloff, _ = conventions.incident_light(points, light.position)
+    cosine = np.maximum(np.einsum("ij,ij->i", to_light, shading_normals), 0.0)
+    albedo = noise_albedo(points, seed)
+    value[where] = (albedo * cosine * falloff / np.pi)[:, None] * light.intensity[None, :]
+    k2 = supersampling * supersampling
+    return value.reshape(camera.height, camera.width, k2, 3).mean(axis=2).astype(np.float32)
+
+
+def perturb_pose(world_to_camera: np.ndarray, angle_deg: float, offset: float, rng: np.random.Generator) -> np.ndarray:
+    """Rotate a camera by ``angle_deg`` about a random axis through its centre and move its
+    centre by ``offset`` (world units) in a random direction: a ``(4, 4)`` world_to_camera."""
+    from scipy.spatial.transform import Rotation
+
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    step = rng.normal(size=3)
+    step *= offset / np.linalg.norm(step)
+    rotation = Rotation.from_rotvec(np.radians(angle_deg) * axis).as_matrix() @ world_to_camera[:3, :3]
+    centre = conventions.camera_centre(world_to_camera) + step
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation
+    matrix[:3, 3] = -rotation @ centre
+    return matrix
+
+
+def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """Rotation angle (degrees) and camera-centre distance (world units) between two world_to_camera."""
+    relative = estimate[:3, :3] @ truth[:3, :3].T
+    angle = np.degrees(np.arccos(np.clip((np.trace(relative) - 1) / 2, -1.0, 1.0)))
+    return float(angle), float(np.linalg.norm(conventions.camera_centre(estimate) - conventions.camera_centre(truth)))

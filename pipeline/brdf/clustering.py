@@ -82,6 +82,8 @@ def split_brdf(params, offsets, u, v, r, members, tau: float = 0.5,
     Returns
     -------
     p1, p2 : (3, P) float64, feasible
+    preference : (n,) float64, each member's single-lumitexel Gauss-Newton step projected on
+        e_max (> 0: the lumitexel prefers p1) - the fallback distribution of a split
     """
     _, ex = ft.parameter_covariance(params, offsets, u, v, r, members, intensity_weight)
     p = np.asarray(params, dtype=np.float64)
@@ -94,13 +96,14 @@ def split_brdf(params, offsets, u, v, r, members, tau: float = 0.5,
     spread = len(members) * h_inv @ (g.T @ g) @ h_inv
     lam, vec = np.linalg.eigh(spread)
     step = tau * np.sqrt(max(lam[-1], 0.0)) * vec[:, -1]
+    preference = -(g @ h_inv) @ vec[:, -1]  # delta_L = -n H^-1 g_L, up to the positive n
     x = ft._to_internal(p).ravel()
     lb, ub = (b.ravel() for b in ft._internal_bounds(p.shape))
     out = []
     for sign in (1.0, -1.0):
         xi = np.clip(x + sign * step, lb, ub).reshape(p.shape)
         out.append(ft.make_feasible(ft._from_internal(xi)))
-    return out[0], out[1]
+    return out[0], out[1], preference
 
 
 class _State:
@@ -144,6 +147,31 @@ def _distribute(e1, e2):
         if side.sum() in (0, n):  # all differences equal: split by order (still deterministic)
             side = (np.arange(n) >= n // 2).astype(np.int32)
     return side
+
+
+def _local_split(state, children, members, side, max_iterations):
+    """Recluster-fit the two children over the members until the membership is stable.
+
+    Returns (children, side) or (children, None) when one side ends up empty.
+    """
+    children = children.copy()
+    for it in range(max_iterations):
+        if it > 0 or side is None:
+            e = state.errors(children, members)
+            new_side = _distribute(e[:, 0], e[:, 1])
+            if side is not None and it > 0 and np.array_equal(new_side, side):
+                break
+            side = new_side
+        if side.sum() in (0, len(side)):
+            return children, None
+        for c in (0, 1):
+            children[c] = state.fit(members[side == c], children[c])
+    else:
+        e = state.errors(children, members)
+        side = _distribute(e[:, 0], e[:, 1])
+    if side.sum() in (0, len(side)):
+        return children, None
+    return children, side
 
 
 def _global_recluster(state, params, assign):
@@ -226,29 +254,23 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
             break
         k = int(order[0])  # eq. 3: the largest total error, in units of the cluster's signal
         members = np.flatnonzero(assign == k)
-        p1, p2 = split_brdf(params[k], offsets, u, v, r, sel[members], tau, intensity_weight)
-        children = np.stack([p1, p2])
-        side = None
-        for _ in range(max_local_iterations):  # local recluster-fit of the two children
-            e = state.errors(children, members)
-            new_side = _distribute(e[:, 0], e[:, 1])
-            if side is not None and np.array_equal(new_side, side):
-                break
-            side = new_side
-            if side.sum() in (0, len(side)):
-                break
-            for c in (0, 1):
-                children[c] = state.fit(members[side == c], children[c])
-        if side is None or side.sum() in (0, len(side)):
-            unsplittable.add(k)
-            continue
-        e = state.errors(children, members)
-        gain = totals[k] - float(e[np.arange(len(members)), side].sum())
+        p1, p2, pref = split_brdf(params[k], offsets, u, v, r, sel[members], tau, intensity_weight)
         if target is None:  # automatic |M|: in signal units, against the single-BRDF error
-            pays = gain / scale[k] >= split_margin * reference / signal_all
+            needed = split_margin * reference / signal_all * scale[k]
         else:
-            pays = gain >= split_margin * totals[k]
-        if not pays:  # a split that only fits noise: try the next cluster
+            needed = split_margin * totals[k]
+        # seed: distribute by E; if that does not pay off, start from the lumitexels' own
+        # preferred direction along e_max instead (then refit / redistribute by E as usual)
+        for first in (None, (pref <= 0).astype(np.int32)):
+            children, side = _local_split(state, np.stack([p1, p2]), members, first,
+                                          max_local_iterations)
+            if side is None:
+                continue
+            e = state.errors(children, members)
+            gain = totals[k] - float(e[np.arange(len(members)), side].sum())
+            if gain >= needed:
+                break
+        else:
             unsplittable.add(k)
             continue
         trial_params = np.concatenate([params, children[1:2]], axis=0)
@@ -260,6 +282,7 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
             unsplittable.add(k)
             continue
         params, assign, err = trial_params, trial_assign, trial_err
+        unsplittable.clear()  # memberships changed: a refused cluster may split now
         history.append((params.shape[0], state.rms(params, assign)))
         if progress is not None:
             progress(min(params.shape[0] / limit, 1.0))

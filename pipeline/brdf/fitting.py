@@ -683,3 +683,67 @@ def assigned_sse(basis, weights, cluster, offsets, u, v, r, sel=None, intensity_
 def rms_of(sse_total: float, n_samples: int) -> float:
     """RMS over all samples and channels from a plain SSE: ``sqrt(SSE / (3 n))``."""
     return math.sqrt(sse_total / max(3 * n_samples, 1))
+
+
+# --------------------------------------------------------------------------- combination GN
+@njit(parallel=True, cache=True, fastmath=False)
+def _combo_gn_kernel(params, t, sel, offsets, u, v, r, mat):
+    """Gauss-Newton matrix of the combination ``sum_j t_j f_j u_z`` wrt all params, (m3P, m3P)."""
+    m, _, p = params.shape
+    q = 3 * p
+    nq = m * q
+    n_sel = sel.shape[0]
+    nb = min(_BLOCKS, max(n_sel, 1))
+    acc = np.zeros((nb, nq, nq))
+    for b in prange(nb):
+        jac = np.zeros((m, 3, p))
+        row = np.zeros((3, nq))  # d pred_c / d params (flattened), per channel
+        for li in range(b * n_sel // nb, (b + 1) * n_sel // nb):
+            lum = sel[li]
+            for s in range(offsets[lum], offsets[lum + 1]):
+                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
+                dz = u[s, 2] * v[s, 2]
+                row[:, :] = 0.0
+                for j in range(m):
+                    tj = t[li, j]
+                    if tj == 0.0:
+                        continue
+                    for c in range(3):
+                        _jac_into(params, j, c, dxy, dz, u[s, 2], jac)
+                        for k in range(p):
+                            row[c, j * q + c * p + k] = tj * jac[j, c, k]
+                for c in range(3):
+                    for c2 in range(3):
+                        mc = mat[c, c2]
+                        for i in range(nq):
+                            ri = row[c, i] * mc
+                            if ri == 0.0:
+                                continue
+                            for k in range(nq):
+                                acc[b, i, k] += ri * row[c2, k]
+    h = np.zeros((nq, nq))
+    for b in range(nb):
+        h += acc[b]
+    return h
+
+
+def combo_hessian(params, t, offsets, u, v, r, sel, intensity_weight=DEFAULT_INTENSITY_WEIGHT):
+    """Gauss-Newton Hessian ``2 D J^T M J D`` of a combination's SSE in internal coordinates.
+
+    Parameters
+    ----------
+    params : (m, 3, P); t : (n_sel, m) weights; sel : (n_sel,) int64
+
+    Returns
+    -------
+    h : (m 3 P, m 3 P) float64
+    """
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    p = np.ascontiguousarray(params, dtype=np.float64)
+    h = _combo_gn_kernel(p, np.ascontiguousarray(t, dtype=np.float64), sel, offsets, u, v, r,
+                         error_matrix(intensity_weight))
+    d = np.ones_like(p)
+    d[..., 3::3] = p[..., 3::3]
+    d = d.ravel()
+    return 2.0 * h * np.outer(d, d)

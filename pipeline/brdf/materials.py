@@ -51,7 +51,7 @@ class MaterialFitConfig:
     """Seed 6.1: lumitexels per cluster for the final refit."""
     basis_size: int = 6
     """m: at most this many basis BRDFs per cluster (own, 2 variants, neighbours, similar)."""
-    pfa_iterations: int = 100
+    pfa_iterations: int = 50
     """Objective evaluations of the PFA refinement per cluster (0 disables PFA)."""
     pfa_subset: int = 2000
     """Lumitexels per cluster used by the PFA refinement."""

@@ -314,5 +314,8 @@ def refine_basis(basis_k, offsets, u, v, r, members, iterations: int = 30,
         sse, grad, _ = ft.combo_objective(p, w, offsets, u, v, r, members, intensity_weight)
         return sse, grad
 
-    p, val, _ = ft.minimize_brdfs(objective, basis_k, maxeval=iterations)
+    # Gauss-Newton preconditioning at the start (weights of the start projection)
+    w0 = project(basis_k[None], nb, zeros, offsets, u, v, r, members, intensity_weight)
+    h = ft.combo_hessian(basis_k, w0, offsets, u, v, r, members, intensity_weight)
+    p, val, _ = ft.minimize_brdfs(objective, basis_k, maxeval=iterations, hessian=h)
     return p, val

@@ -84,6 +84,12 @@ class Config:
     surface (a per-shot depth buffer within this relative depth difference); else background or
     an occluder is mixed into the colour. 0 disables the test."""
 
+    depth_visibility: bool = False
+    """Trust the depth buffer for visibility where the footprint matches the sample's depth, and
+    cast visibility rays only where it does not (to tell hidden from silhouette). About halves the
+    ray count; an occluder closer than ``edge_tolerance`` in depth would go unseen. Needs
+    ``edge_tolerance > 0``."""
+
     footprint: int = 2
     """Saturation neighbourhood of a lookup: 2 (the bilinear 2x2) or 3 (3x3 around the pixel)."""
 
@@ -252,7 +258,8 @@ def reflected(pixel: np.ndarray, exposure: float, intensity: np.ndarray, falloff
 
 def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, caster: RayCaster,
                 grazing_cos: float = 0.05, footprint: int = 2, chunk: int = 1_000_000,
-                zbuf: np.ndarray | None = None, edge_tolerance: float = 0.01) -> ShotSamples:
+                zbuf: np.ndarray | None = None, edge_tolerance: float = 0.01,
+                depth_visibility: bool = False) -> ShotSamples:
     """The samples one shot gives every lumitexel (seed section 4).
 
     Parameters
@@ -261,7 +268,7 @@ def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, 
     shot : ``pipeline.manifest.Shot`` (camera, light, exposure).
     image, clipped : from :func:`pipeline.imageio.read_linear`.
     caster : ray caster of the mesh.
-    grazing_cos, footprint, chunk, edge_tolerance : see :class:`Config`.
+    grazing_cos, footprint, chunk, edge_tolerance, depth_visibility : see :class:`Config`.
     zbuf : (h, w) optional depth buffer of the shot (:func:`pipeline.geometry.sampling.depth_buffer`);
         without it the silhouette test is skipped.
 
@@ -301,16 +308,23 @@ def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, 
             a[keep] for a in (index, to_light, falloff, distance, incoming, values, status, pixels, depth))
 
         geometric = surface.geometric[start:stop]
-        keep = caster.visible_from(points[index], eye, geometric[index])
-        rejected["not_visible"] += int((~keep).sum())
-        index, to_light, falloff, distance, incoming, values, status, pixels, depth = (
-            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status, pixels, depth))
-
         if zbuf is not None and edge_tolerance > 0:
-            keep = footprint_on_surface(zbuf, pixels, depth, edge_tolerance)
-            rejected["silhouette"] += int((~keep).sum())
-            index, to_light, falloff, distance, incoming, values, status = (
-                a[keep] for a in (index, to_light, falloff, distance, incoming, values, status))
+            on_surface = footprint_on_surface(zbuf, pixels, depth, edge_tolerance)
+            if depth_visibility:
+                # Rays only where the depth buffer is in doubt (to tell hidden from silhouette).
+                visible = on_surface.copy()
+                doubt = np.flatnonzero(~on_surface)
+                visible[doubt] = caster.visible_from(points[index[doubt]], eye, geometric[index[doubt]])
+            else:
+                visible = caster.visible_from(points[index], eye, geometric[index])
+            rejected["not_visible"] += int((~visible).sum())
+            rejected["silhouette"] += int((visible & ~on_surface).sum())
+            keep = visible & on_surface
+        else:
+            keep = caster.visible_from(points[index], eye, geometric[index])
+            rejected["not_visible"] += int((~keep).sum())
+        index, to_light, falloff, distance, incoming, values, status = (
+            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status))
 
         keep = caster.lit_by(points[index], to_light, distance, geometric[index])
         rejected["shadowed"] += int((~keep).sum())
@@ -486,7 +500,7 @@ def run(ctx, config: Config) -> dict:
             image, clipped = read_linear(shot.image, settings["color_space"], settings["saturation"])
             zbuf = depth_buffer(mesh.vertices, mesh.faces, shot.camera) if config.edge_tolerance > 0 else None
             samples = sample_shot(surface, shot, image, clipped, caster, config.grazing_cos, config.footprint,
-                                  config.chunk, zbuf, config.edge_tolerance)
+                                  config.chunk, zbuf, config.edge_tolerance, config.depth_visibility)
             del image, clipped, zbuf
             for reason, n in samples.rejected.items():
                 rejected[reason] += n

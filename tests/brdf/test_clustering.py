@@ -43,7 +43,7 @@ def test_split_brdf_moves_along_the_disagreement(same_colour_data):
     d = same_colour_data
     sel = ft.select_lumitexels(d.offsets, d.u, d.v, 1000, seed=0)
     avg = ft.fit_brdf(d.offsets, d.u, d.v, d.r, sel).params
-    p1, p2 = cl.split_brdf(avg, d.offsets, d.u, d.v, d.r, sel, tau=0.5)
+    p1, p2, _ = cl.split_brdf(avg, d.offsets, d.u, d.v, d.r, sel, tau=0.5)
     # the split opens the exponents towards the two true ones (8 and 60)
     n_lo, n_hi = sorted([p1[0, 3], p2[0, 3]])
     assert n_lo < avg[0, 3] < n_hi and n_lo < 20 and n_hi > 40

@@ -145,3 +145,16 @@ def test_best_view_and_density(sphere):
     tpu1 = atlases.texels_per_unit(vertices, faces, best, 1.0)
     tpu4 = atlases.texels_per_unit(vertices, faces, best, 4.0)
     assert tpu4 == pytest.approx(2 * tpu1)
+
+
+def test_existing_uvs_are_sized_for_the_target_texel_count(sphere):
+    vertices, faces, normals = sphere
+    given = atlases.xatlas_atlas(vertices, faces, normals, texels_per_unit=300.0, max_size=4096, padding=2)
+    assert atlases.uv_problem(given.uv, given.corner_index) is None
+    atlas = atlases.mesh_uv_atlas(given.uv, given.corner_index, target_texels=40000, max_size=4096)
+    assert atlas.source == "mesh" and atlas.width == atlas.height
+    texels = atlases.rasterise(atlas)
+    assert texels.overlaps == 0
+    assert len(texels.face) == pytest.approx(40000, rel=0.05)
+    capped = atlases.mesh_uv_atlas(given.uv, given.corner_index, target_texels=1e9, max_size=512)
+    assert capped.width == 512

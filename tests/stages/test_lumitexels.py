@@ -16,7 +16,7 @@ from pipeline.brdf import lafortune
 from pipeline.geometry.mesh import interpolate
 from pipeline.geometry.raycast import RayCaster
 from pipeline.imageio import read_linear
-from pipeline.manifest import Camera, Light, Shot, load_manifest
+from pipeline.manifest import Camera, Light, Shot
 from pipeline.runner import ObjectFolder, run_stage
 from pipeline.stages import capture, lumitexels
 
@@ -162,6 +162,30 @@ def test_blob_st_primvar_is_facevarying_and_indexed(blob):
     assert set(spec.attributes.keys()) == {"primvars:st", "primvars:st:indices"}
 
 
+def test_blob_depth_visibility_agrees_with_rays(blob):
+    from pipeline.geometry.mesh import face_normals
+    from pipeline.geometry.sampling import depth_buffer
+
+    _, arrays, stage = blob
+    mesh = usdio.read_mesh(stage)
+    shot = usdio.read_shots(stage)[3]
+    face = np.asarray(arrays["face"])
+    surface = lumitexels.Surface(np.asarray(arrays["position"]).astype(np.float64),
+                                 np.asarray(arrays["normal"]).astype(np.float64),
+                                 face_normals(mesh.vertices, mesh.faces)[face], np.asarray(arrays["frame"]))
+    image, clipped = read_linear(shot.image, "lin_rec709")
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    zbuf = depth_buffer(mesh.vertices, mesh.faces, shot.camera)
+    rays = lumitexels.sample_shot(surface, shot, image, clipped, caster, zbuf=zbuf)
+    depth = lumitexels.sample_shot(surface, shot, image, clipped, caster, zbuf=zbuf, depth_visibility=True)
+    # The table written by the stage holds exactly the ray-mode samples of this shot.
+    rows = samples_of(arrays)[np.asarray(arrays["shot"]) == shot.index]
+    assert np.array_equal(rows, rays.lumitexel)
+    same = np.intersect1d(rays.lumitexel, depth.lumitexel)
+    assert len(same) >= 0.999 * max(len(rays.lumitexel), len(depth.lumitexel)) > 5000
+    assert sum(rays.rejected.values()) == sum(depth.rejected.values())
+
+
 # --------------------------------------------------------------------------- the ball: saturation
 @pytest.fixture(scope="module")
 def ball(tmp_path_factory, ball_dir):
@@ -188,7 +212,7 @@ def test_ball_rejects_saturated_samples_and_keeps_the_rest(ball, ball_dir):
     # Every visible texel has its facing lights as samples, minus the rejected ones.
     assert np.all(deficit[visible] >= 0)
     assert np.median(deficit[visible]) == 0 and np.percentile(deficit[visible], 99) < 10
-    lost = (figures["rejected_saturated"] + figures["rejected_shadowed"] + figures["rejected_nonfinite"]
+    lost = (figures["rejected_saturated"] + figures["rejected_shadowed"] + figures["rejected_nonfinite"] + figures["rejected_silhouette"]
             + figures["rejected_outside_image"] + figures["rejected_not_visible"])
     assert deficit.sum() == lost
     # The back half of the ball has no samples and stays in the table.
@@ -237,14 +261,20 @@ def test_cast_shadows_are_rejected(tmp_path):
     # inscribed polygon so any segment through it is surely blocked by the mesh too.
     mesh = usdio.read_mesh(stage)
     label = _components(mesh.faces, len(mesh.vertices))
-    small = np.argmin(np.bincount(label)) if np.bincount(label)[0] != np.bincount(label)[1] else 1
-    verts = mesh.vertices[label == small]
-    centre = verts.mean(axis=0)
-    radius = 0.97 * np.linalg.norm(verts - centre, axis=1).min()
+    assert label.max() == 1
+
+    def sphere_of(k):
+        verts = mesh.vertices[label == k]
+        return verts.mean(axis=0), np.linalg.norm(verts - verts.mean(axis=0), axis=1).min()
+
+    small = int(np.argmin([sphere_of(k)[1] for k in (0, 1)]))
+    centre, radius = sphere_of(small)
+    radius *= 0.97
     on_big = label[mesh.faces[np.asarray(arrays["face"])][:, 0]] != small
     position = np.asarray(arrays["position"]).astype(np.float64)
     rows = samples_of(arrays)
     shot_of = np.asarray(arrays["shot"])
+    normal = np.asarray(arrays["normal"]).astype(np.float64)
     checked = 0
     for shot in usdio.read_shots(stage):
         to_light = shot.light.position[None, :] - position
@@ -254,9 +284,8 @@ def test_cast_shadows_are_rejected(tmp_path):
         t = np.clip(np.einsum("nj,nj->n", centre[None, :] - position, direction), 0, length)
         closest = position + t[:, None] * direction
         in_shadow = on_big & (np.linalg.norm(closest - centre, axis=1) < radius)
-        frame_n = np.asarray(arrays["normal"]).astype(np.float64)
         view = shot.camera.centre[None, :] - position
-        facing = (np.einsum("nj,nj->n", frame_n, direction) > 0.2) & (np.einsum("nj,nj->n", frame_n, view) > 0)
+        facing = (np.einsum("nj,nj->n", normal, direction) > 0.2) & (np.einsum("nj,nj->n", normal, view) > 0)
         accepted = np.zeros(len(position), dtype=bool)
         accepted[rows[shot_of == shot.index]] = True
         assert not np.any(accepted & in_shadow), shot.name

@@ -76,7 +76,8 @@ def naive_fit(offsets, u, v, r, sel, init):
 
     lb, ub = lf.lower_bounds(k).ravel(), lf.upper_bounds(k).ravel()
     x0 = np.clip(np.asarray(init, np.float64).ravel(), lb, ub)
-    res = least_squares(fun, x0, jac=jac, bounds=(lb, ub), method="trf")
+    with np.errstate(over="ignore", invalid="ignore"):  # no energy bound here: probes overflow
+        res = least_squares(fun, x0, jac=jac, bounds=(lb, ub), method="trf")
     return res.x.reshape(shape)
 
 
@@ -139,7 +140,7 @@ def main(argv=None):
     ap.add_argument("--lumitexels", type=int, default=2_000_000)
     ap.add_argument("--samples", type=int, default=8)
     ap.add_argument("--materials", type=int, default=5)
-    ap.add_argument("--naive-subset", type=int, default=3000, help="lumitexels for the naive comparison")
+    ap.add_argument("--naive-subset", type=int, default=20000, help="lumitexels for the naive comparison")
     ap.add_argument("--auto", action="store_true", help="automatic |M| instead of the true count")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args(argv)

@@ -13,6 +13,10 @@
    (refined -> initial) and refined by point-to-plane ICP of the BA points against the mesh
    surface (a weak prior keeps the Umeyama values for directions the surface cannot fix, e.g.
    the rotation of a sphere). Scale and position relative to the mesh cannot drift.
+6. A last adjustment in the mesh frame (scipy least squares): reprojection errors plus every
+   point's distance to the mesh surface (:func:`surface_adjust`). Points pinned to the surface
+   separate each camera's rotation from its sideways translation, which a free bundle
+   adjustment of a small object leaves loosely coupled.
 
 :func:`refine_poses` works on arrays (images, cameras, mesh) and returns the refined poses with
 the figures its checks need; it never writes anything.
@@ -42,7 +46,7 @@ class RefineOptions:
     min_pair_matches: int = 15
     ransac_px: float = 2.0
     triangulation_gate_px: float = 20.0
-    outlier_px: float = 2.0
+    outlier_px: float = 1.0
     refine_focal: bool = False
     icp_iterations: int = 30
     surface_samples: int = 200_000
@@ -97,8 +101,9 @@ def extract_features(grey: np.ndarray, max_features: int) -> tuple[np.ndarray, n
     options.sift.max_num_features = max_features
     options.use_gpu = False
     extractor = pycolmap.FeatureExtractor.create(options)
-    keypoints, descriptors = extractor.extract(grey)
-    descriptors = np.asarray(descriptors, np.float32)
+    keypoints, descriptors = extractor.extract_from_float32_array(np.ascontiguousarray(grey, np.float32))
+    keypoints = pycolmap.keypoints_to_matrix(keypoints)
+    descriptors = np.asarray(descriptors.data, np.float32)
     descriptors /= np.maximum(np.linalg.norm(descriptors, axis=1, keepdims=True), 1e-12)
     return np.asarray(keypoints[:, :2], np.float64), descriptors
 
@@ -285,6 +290,107 @@ def pose_change(before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
     return float(angle), float(np.linalg.norm(conventions.camera_centre(after) - conventions.camera_centre(before)))
 
 
+# --------------------------------------------------------------------------- mesh-constrained adjustment
+@dataclass
+class Observations:
+    """Feature observations of a reconstruction: ``camera (m,)``, ``point (m,)`` indices, ``uv (m, 2)``."""
+
+    camera: np.ndarray
+    point: np.ndarray
+    uv: np.ndarray
+
+
+def _rotvec_matrices(omega: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(n, 3, 3)`` of rotation vectors ``(n, 3)``."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(omega).as_matrix()
+
+
+def surface_adjust(poses: list, focal: list, cameras: list, points: np.ndarray, observations: Observations,
+                   samples: np.ndarray, sample_normals: np.ndarray, footprint: float, refine_focal: bool = False,
+                   prior_distance: float = 0.01, rounds: int = 3):
+    """Bundle adjustment in the mesh's frame: reprojection errors plus point-to-surface distances.
+
+    Residuals (all in pixels): reprojection (Cauchy-like soft-L1 loss, scale 1 px); the distance
+    of every point to the mesh surface divided by the pixel ``footprint`` (a point one pixel off
+    the surface costs as much as a one-pixel reprojection error); and a weak prior pulling each
+    camera centre towards its start (a move of ``prior_distance``, world units, costs as much as
+    one pixel), which only matters for
+    directions nothing else fixes (a rotationally symmetric surface). The surface's nearest
+    samples are re-found between ``rounds``.
+
+    Pinning points to the surface is what separates a camera's rotation from its sideways
+    translation (for a small object both move its image alike): a free bundle adjustment leaves
+    that coupling to the points' parallax only.
+
+    Returns
+    -------
+    poses : list of (4, 4); focal : list of (fx, fy); points : (n, 3); reprojection (m,) px errors.
+    """
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+    from scipy.spatial import cKDTree
+
+    n_cam, n_pts = len(poses), len(points)
+    rotations0 = np.array([p[:3, :3] for p in poses])
+    centres0 = np.array([conventions.camera_centre(p) for p in poses])
+    focal0 = np.array(focal, dtype=np.float64)
+    principal = np.array([[c.cx, c.cy] for c in cameras])
+    per_cam = 7 if refine_focal else 6
+    tree = cKDTree(samples)
+
+    def unpack(x):
+        cam = x[: n_cam * per_cam].reshape(n_cam, per_cam)
+        rotations = np.einsum("nij,njk->nik", _rotvec_matrices(cam[:, :3]), rotations0)
+        centres = centres0 + cam[:, 3:6]
+        scale = np.exp(cam[:, 6]) if refine_focal else np.ones(n_cam)
+        return rotations, centres, scale, x[n_cam * per_cam:].reshape(n_pts, 3)
+
+    def reproject(rotations, centres, scale, pts):
+        c, p = observations.camera, observations.point
+        local = np.einsum("nij,nj->ni", rotations[c], pts[p] - centres[c])
+        f = focal0[c] * scale[c, None]
+        return f * local[:, :2] / local[:, 2:3] + principal[c]
+
+    def residuals(x, anchors, normals):
+        rotations, centres, scale, pts = unpack(x)
+        reprojection = (reproject(rotations, centres, scale, pts) - observations.uv).ravel()
+        surface = np.einsum("ij,ij->i", normals, pts - anchors) / footprint
+        prior = (centres - centres0).ravel() / prior_distance
+        return np.concatenate([reprojection, surface, prior])
+
+    m = len(observations.camera)
+    sparsity = lil_matrix((2 * m + n_pts + 3 * n_cam, n_cam * per_cam + 3 * n_pts), dtype=np.int8)
+    rows = np.arange(m)
+    for k in range(per_cam):
+        sparsity[2 * rows, observations.camera * per_cam + k] = 1
+        sparsity[2 * rows + 1, observations.camera * per_cam + k] = 1
+    for k in range(3):
+        columns = n_cam * per_cam + 3 * observations.point + k
+        sparsity[2 * rows, columns] = 1
+        sparsity[2 * rows + 1, columns] = 1
+        sparsity[2 * m + np.arange(n_pts), n_cam * per_cam + 3 * np.arange(n_pts) + k] = 1
+        sparsity[2 * m + n_pts + 3 * np.arange(n_cam) + k, np.arange(n_cam) * per_cam + 3 + k] = 1
+    x = np.concatenate([np.zeros(n_cam * per_cam), points.ravel()])
+    for _ in range(rounds):
+        _, nearest = tree.query(unpack(x)[3])
+        solution = least_squares(residuals, x, jac_sparsity=sparsity.tocsr(), loss="soft_l1", f_scale=0.3,
+                                 x_scale="jac", method="trf", args=(samples[nearest], sample_normals[nearest]),
+                                 max_nfev=400)
+        log.debug("surface_adjust: cost %.4g (%s, %d evaluations)", solution.cost, solution.message, solution.nfev)
+        x = solution.x
+    rotations, centres, scale, pts = unpack(x)
+    out_poses = []
+    for rotation, centre in zip(rotations, centres):
+        matrix = np.eye(4)
+        matrix[:3, :3] = rotation
+        matrix[:3, 3] = -rotation @ centre
+        out_poses.append(matrix)
+    errors = np.linalg.norm(reproject(rotations, centres, scale, pts) - observations.uv, axis=1)
+    return out_poses, [tuple(f) for f in focal0 * scale[:, None]], pts, errors
+
+
 # --------------------------------------------------------------------------- the refinement
 def _match_all(features, cameras, options: RefineOptions) -> dict:
     pairs = {}
@@ -402,16 +508,52 @@ def refine_poses(images: list[np.ndarray], cameras: list, vertices: np.ndarray, 
     samples, normals = surface_samples(vertices, faces, options.surface_samples)
     scale, rotation, translation, surface_rms = anchor_to_surface(ba_points, scale, rotation, translation,
                                                                   samples, normals, options.icp_iterations)
-    refined = [transform_pose(p, scale, rotation, translation) for p in ba_poses]
+    anchored_poses = [transform_pose(p, scale, rotation, translation) for p in ba_poses]
+    anchored = scale * ba_points @ rotation.T + translation
+    footprint = _footprint(anchored, anchored_poses, focal)
+    # Final adjustment in the mesh frame with the points held to the surface. Points far off the
+    # surface are wrong tracks (matches that happen to satisfy the epipolar geometry): drop them
+    # first, a least-squares surface term would drag the whole rig towards them.
+    distance = _surface_distances(anchored, samples, normals)
+    sigma = 1.4826 * np.median(np.abs(distance))
+    on_surface = np.abs(distance) <= max(5 * sigma, 2 * footprint)
+    ids = {point_id: n for n, point_id in enumerate(reconstruction.points3D)}
+    renumber = np.cumsum(on_surface) - 1
+    anchored = anchored[on_surface]
+    kept = [(renumber[ids[point_id]], image, k) for point_id, image, k, _ in final if on_surface[ids[point_id]]]
+    observations_list = Observations(np.array([image for _, image, _ in kept]), np.array([p for p, _, _ in kept]),
+                                     np.array([keypoints[image][k] for _, image, k in kept]))
+    refined, focal, adjusted, errors = surface_adjust(anchored_poses, focal, cameras, anchored, observations_list,
+                                                      samples, normals, footprint, options.refine_focal)
+    after = errors
+    surface_rms = _surface_rms(adjusted, samples, normals)
     centres_refined = np.array([conventions.camera_centre(p) for p in refined])
     scale_vs_initial = umeyama(centres_refined, centres_initial)[0]
     changes = np.array([pose_change(a, b) for a, b in zip(poses, refined)])
-    anchored = scale * ba_points @ rotation.T + translation
-    depths = np.array([np.median((anchored @ p[:3, :3].T + p[:3, 3])[:, 2]) for p in refined])
-    footprint = float(np.median(depths / np.array([f[0] for f in focal])))
     return Refinement(refined, focal, float(np.sqrt(np.mean(before**2))), float(np.sqrt(np.mean(after**2))),
-                      observations, len(ba_points), surface_rms, footprint, float(scale_vs_initial),
+                      observations, len(adjusted), surface_rms, footprint, float(scale_vs_initial),
                       changes[:, 0], changes[:, 1])
+
+
+def _footprint(points: np.ndarray, poses: list, focal: list) -> float:
+    """Median world size of a pixel at the points' depth (world units per pixel)."""
+    depths = np.array([np.median((points @ p[:3, :3].T + p[:3, 3])[:, 2]) for p in poses])
+    return float(np.median(depths / np.array([f[0] for f in focal])))
+
+
+def _surface_distances(points: np.ndarray, samples: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Signed point-to-plane distances ``(n,)`` of points to their nearest surface samples."""
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(samples).query(points)
+    return np.einsum("ij,ij->i", normals[nearest], points - samples[nearest])
+
+
+def _surface_rms(points: np.ndarray, samples: np.ndarray, normals: np.ndarray) -> float:
+    """RMS point-to-plane distance of points to their nearest surface samples (5-MAD inliers)."""
+    distance = _surface_distances(points, samples, normals)
+    sigma = max(1.4826 * np.median(np.abs(distance)), 1e-15)
+    return float(np.sqrt(np.mean(distance[np.abs(distance) < 5 * sigma] ** 2)))
 
 
 @dataclass(frozen=True)

@@ -285,8 +285,8 @@ def render_grey_card(camera, centre, normal, half_size: float, albedo, light, ex
 
 
 # --------------------------------------------------------------------------- textured renders (pose refinement)
-def noise_albedo(points: np.ndarray, seed: int = 0, waves: int = 48, shortest: float = 0.003,
-                 longest: float = 0.02) -> np.ndarray:
+def noise_albedo(points: np.ndarray, seed: int = 0, waves: int = 64, shortest: float = 0.002,
+                 longest: float = 0.012) -> np.ndarray:
     """A high-frequency procedural albedo on 3D points: ``(n,) float64`` in about [0.05, 0.95].
 
     A sum of ``waves`` plane waves with random directions, phases and wavelengths between
@@ -302,7 +302,7 @@ def noise_albedo(points: np.ndarray, seed: int = 0, waves: int = 48, shortest: f
     total = np.zeros(len(points))
     for k in range(waves):  # a loop over waves keeps memory at (n,), not (n, waves)
         total += np.sin(points @ frequencies[k] + phases[k])
-    return 0.5 + 0.45 * np.tanh(1.5 * total / np.sqrt(waves / 2))
+    return 0.5 + 0.45 * np.tanh(0.8 * total / np.sqrt(waves / 2))
 
 
 def render_textured(caster, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, camera, light,

@@ -21,7 +21,9 @@ form, so everything is a weighted least-squares problem; ``s = 1`` is plain RGB 
 Optimisation: nlopt LD_SLSQP with the analytic gradient (from the analytic Jacobian of
 :mod:`pipeline.brdf.lafortune`), the box bounds of that module and its non-linear lobe energy
 bound. Internally the exponent is optimised as ``log N`` (N spans 1..10000; in log space a step
-means the same relative lobe-width change everywhere). Starts: the given initial BRDF (e.g. the
+means the same relative lobe-width change everywhere), and the variables are whitened with the
+Gauss-Newton Hessian at the start (:func:`minimize_brdfs`): SLSQP then converges in ~10-30
+evaluations instead of ~60-130 (measured on the library materials). Starts: the given initial BRDF (e.g. the
 average BRDF, as the seed does) or, without one, a data-driven rho_d plus a few exponent starts
 (``N`` = 3, 12, 50, 200, 1000 with a lobe height matched to the observed highlights), each run
 briefly; the best continues. Covariance after the fit: Gauss-Newton ``(J^T M J)^-1 sigma^2``.
@@ -32,9 +34,11 @@ subsets never copy samples.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import nlopt
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -43,6 +47,34 @@ from . import lafortune as lf
 DEFAULT_INTENSITY_WEIGHT = 2.0
 EXPONENT_STARTS = (3.0, 12.0, 50.0, 200.0, 1000.0)
 _BLOCKS = 64  # reduction blocks of the parallel kernels (>> cores, keeps the result deterministic)
+
+
+#: below this many sample x BRDF evaluations a kernel runs on one thread: waking the worker
+#: threads costs ~1-100 ms on a loaded machine (measured 100x slower small fits on 2 busy
+#: cores), far more than the work itself
+PARALLEL_MIN_WORK = 200_000
+
+
+@contextmanager
+def threads_for(work: float):
+    """Run the numba kernels inside single-threaded when ``work`` is small (see above)."""
+    n = numba.get_num_threads()
+    if work >= PARALLEL_MIN_WORK or n == 1:
+        yield
+        return
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(n)
+
+
+def sample_count(offsets, sel) -> int:
+    """Number of samples of the lumitexels ``sel`` (None = all)."""
+    if sel is None:
+        return int(offsets[-1])
+    sel = np.asarray(sel, dtype=np.int64)
+    return int((offsets[sel + 1] - offsets[sel]).sum()) if len(sel) else 0
 
 
 def error_matrix(intensity_weight: float = DEFAULT_INTENSITY_WEIGHT) -> np.ndarray:
@@ -120,8 +152,8 @@ def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
         for li in range(lo, hi):
             lum = sel[li]
             for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-                dz = u[s, 2] * v[s, 2]
+                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+                dz = float(u[s, 2]) * v[s, 2]
                 uz = u[s, 2]
                 res[0] = -r[s, 0]
                 res[1] = -r[s, 1]
@@ -165,8 +197,8 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
         for k in range(nk):
             e = 0.0
             for s in range(a, b):
-                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-                dz = u[s, 2] * v[s, 2]
+                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+                dz = float(u[s, 2]) * v[s, 2]
                 d0 = lf.brdf_value(params[k], 0, dxy, dz) * u[s, 2] - r[s, 0]
                 d1 = lf.brdf_value(params[k], 1, dxy, dz) * u[s, 2] - r[s, 1]
                 d2 = lf.brdf_value(params[k], 2, dxy, dz) * u[s, 2] - r[s, 2]
@@ -195,8 +227,8 @@ def _gn_kernel(params, sel, offsets, u, v, r, mat):
         for li in range(lo, hi):
             lum = sel[li]
             for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-                dz = u[s, 2] * v[s, 2]
+                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+                dz = float(u[s, 2]) * v[s, 2]
                 for c in range(3):
                     res[c] = lf.radiance_jacobian_row(params, c, dxy, dz, u[s, 2], jac[c]) - r[s, c]
                 for c in range(3):
@@ -246,7 +278,9 @@ def combo_objective(params, t, offsets, u, v, r, sel=None, intensity_weight=DEFA
     u, v, r = _arrays(u, v, r)
     p = np.ascontiguousarray(params, dtype=np.float64)
     t = np.ascontiguousarray(t, dtype=np.float64)
-    sse, grad, count = _combo_kernel(p, t, sel, offsets, u, v, r, error_matrix(intensity_weight), want_grad)
+    with threads_for(sample_count(offsets, sel) * p.shape[0]):
+        sse, grad, count = _combo_kernel(p, t, sel, offsets, u, v, r, error_matrix(intensity_weight),
+                                         want_grad)
     return float(sse), grad, int(count)
 
 
@@ -270,8 +304,9 @@ def lumitexel_errors(params, offsets, u, v, r, sel=None, intensity_weight=DEFAUL
         p = p[None]
     mat = error_matrix(intensity_weight)
     out = np.empty((len(sel), p.shape[0]), dtype=np.float32)
-    for a in range(0, len(sel), chunk):  # chunks bound the float32 output only; kernel is streaming
-        _lumitexel_error_kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, out[a:a + chunk])
+    with threads_for(sample_count(offsets, sel) * p.shape[0]):
+        for a in range(0, len(sel), chunk):  # chunks bound the float32 output; kernel streams
+            _lumitexel_error_kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, out[a:a + chunk])
     return out
 
 
@@ -289,7 +324,8 @@ def parameter_covariance(params, offsets, u, v, r, sel=None, intensity_weight=DE
     sel = _sel(offsets, sel)
     u, v, r = _arrays(u, v, r)
     p = np.ascontiguousarray(params, dtype=np.float64)
-    h, grads, sse, count = _gn_kernel(p, sel, offsets, u, v, r, error_matrix(intensity_weight))
+    with threads_for(sample_count(offsets, sel) * 4):
+        h, grads, sse, count = _gn_kernel(p, sel, offsets, u, v, r, error_matrix(intensity_weight))
     dof = max(3.0 * count - p.size, 1.0)
     sigma2 = sse / dof
     cov = np.linalg.pinv(h, rcond=1e-12, hermitian=True) * sigma2
@@ -416,9 +452,7 @@ def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7
     opt.set_ftol_rel(ftol_rel)
     opt.set_xtol_rel(xtol_rel)
     opt.set_maxeval(int(maxeval))
-    if amat is None:  # plain coordinates: y = x - x0 (so both paths share to_x)
-        pass
-    try:
+    try:  # without a Hessian y = x - x0, so both paths share to_x
         opt.optimize(np.zeros(n))
     except (nlopt.RoundoffLimited, ValueError, RuntimeError):
         pass  # SLSQP gives up at round-off; the best feasible point seen is still valid
@@ -437,7 +471,8 @@ def gn_hessian(params, offsets, u, v, r, sel, intensity_weight=DEFAULT_INTENSITY
     h : (3P, 3P) float64
     """
     p = make_feasible(params)
-    h, _, _, _ = _gn_kernel(p, sel, offsets, u, v, r, error_matrix(intensity_weight))
+    with threads_for(sample_count(offsets, sel) * 4):
+        h, _, _, _ = _gn_kernel(p, sel, offsets, u, v, r, error_matrix(intensity_weight))
     d = np.ones_like(p)
     d[:, 3::3] = p[:, 3::3]
     d = d.ravel()
@@ -536,17 +571,18 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
         h = gn_hessian(start, offsets, u, v, r, sel, intensity_weight) if precondition else None
         return minimize_brdfs(objective, start[None], maxeval=budget, hessian=h)
 
-    if len(starts) > 1:
-        trials = []
-        for s in starts:
-            p, val, n = run(s, start_evals)
-            trials.append((val, p[0]))
-            evals += n
-        start = min(trials, key=lambda t: t[0])[1]
-    else:
-        start = starts[0]
-    p, val, n = run(start, maxeval)
-    count = int(offsets[sel + 1].sum() - offsets[sel].sum()) if len(sel) else 0
+    with threads_for(sample_count(offsets, sel)):
+        if len(starts) > 1:
+            trials = []
+            for s in starts:
+                p, val, n = run(s, start_evals)
+                trials.append((val, p[0]))
+                evals += n
+            start = min(trials, key=lambda t: t[0])[1]
+        else:
+            start = starts[0]
+        p, val, n = run(start, maxeval)
+    count = sample_count(offsets, sel)
     return BrdfFit(params=p[0], error=val / max(count, 1), samples=count, evaluations=evals + n)
 
 
@@ -591,7 +627,8 @@ def highlight_score(offsets, u, v, sel=None, exponent: float = 20.0) -> np.ndarr
     sel = _sel(offsets, sel)
     u, v, _ = _arrays(u, v, v)
     out = np.empty(len(sel))
-    _highlight_score(sel, offsets, u, v, float(exponent), out)
+    with threads_for(sample_count(offsets, sel)):
+        _highlight_score(sel, offsets, u, v, float(exponent), out)
     return out
 
 
@@ -635,16 +672,16 @@ def _assigned_kernel(basis, weights, cluster, sel, offsets, u, v, r, mat, out):
         p = basis[cluster[li]]
         e = 0.0
         for s in range(offsets[lum], offsets[lum + 1]):
-            dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-            dz = u[s, 2] * v[s, 2]
-            d0 = -r[s, 0]
-            d1 = -r[s, 1]
-            d2 = -r[s, 2]
+            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+            dz = float(u[s, 2]) * v[s, 2]
+            d0 = -float(r[s, 0])
+            d1 = -float(r[s, 1])
+            d2 = -float(r[s, 2])
             for j in range(nb):
-                w = weights[li, j]
+                w = float(weights[li, j])  # float64: float32 * float32 would round here
                 if w == 0.0:
                     continue
-                w *= u[s, 2]
+                w *= float(u[s, 2])
                 d0 += w * lf.brdf_value(p[j], 0, dxy, dz)
                 d1 += w * lf.brdf_value(p[j], 1, dxy, dz)
                 d2 += w * lf.brdf_value(p[j], 2, dxy, dz)
@@ -673,10 +710,11 @@ def assigned_sse(basis, weights, cluster, offsets, u, v, r, sel=None, intensity_
     sel = _sel(offsets, sel)
     u, v, r = _arrays(u, v, r)
     out = np.empty(len(sel))
-    _assigned_kernel(np.ascontiguousarray(basis, dtype=np.float64),
-                     np.ascontiguousarray(weights, dtype=np.float32),
-                     np.ascontiguousarray(cluster, dtype=np.int32), sel, offsets, u, v, r,
-                     error_matrix(intensity_weight), out)
+    with threads_for(sample_count(offsets, sel) * np.shape(basis)[1]):
+        _assigned_kernel(np.ascontiguousarray(basis, dtype=np.float64),
+                         np.ascontiguousarray(weights, dtype=np.float32),
+                         np.ascontiguousarray(cluster, dtype=np.int32), sel, offsets, u, v, r,
+                         error_matrix(intensity_weight), out)
     return out
 
 
@@ -701,8 +739,8 @@ def _combo_gn_kernel(params, t, sel, offsets, u, v, r, mat):
         for li in range(b * n_sel // nb, (b + 1) * n_sel // nb):
             lum = sel[li]
             for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-                dz = u[s, 2] * v[s, 2]
+                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+                dz = float(u[s, 2]) * v[s, 2]
                 row[:, :] = 0.0
                 for j in range(m):
                     tj = t[li, j]
@@ -712,15 +750,19 @@ def _combo_gn_kernel(params, t, sel, offsets, u, v, r, mat):
                         _jac_into(params, j, c, dxy, dz, u[s, 2], jac)
                         for k in range(p):
                             row[c, j * q + c * p + k] = tj * jac[j, c, k]
-                for c in range(3):
+                for c in range(3):  # row[c] is non-zero only at channel-c parameters
                     for c2 in range(3):
                         mc = mat[c, c2]
-                        for i in range(nq):
-                            ri = row[c, i] * mc
-                            if ri == 0.0:
-                                continue
-                            for k in range(nq):
-                                acc[b, i, k] += ri * row[c2, k]
+                        for j in range(m):
+                            for k in range(p):
+                                i = j * q + c * p + k
+                                ri = row[c, i] * mc
+                                if ri == 0.0:
+                                    continue
+                                for j2 in range(m):
+                                    base = j2 * q + c2 * p
+                                    for k2 in range(p):
+                                        acc[b, i, base + k2] += ri * row[c2, base + k2]
     h = np.zeros((nq, nq))
     for b in range(nb):
         h += acc[b]
@@ -741,8 +783,9 @@ def combo_hessian(params, t, offsets, u, v, r, sel, intensity_weight=DEFAULT_INT
     sel = _sel(offsets, sel)
     u, v, r = _arrays(u, v, r)
     p = np.ascontiguousarray(params, dtype=np.float64)
-    h = _combo_gn_kernel(p, np.ascontiguousarray(t, dtype=np.float64), sel, offsets, u, v, r,
-                         error_matrix(intensity_weight))
+    with threads_for(sample_count(offsets, sel) * p.size):
+        h = _combo_gn_kernel(p, np.ascontiguousarray(t, dtype=np.float64), sel, offsets, u, v, r,
+                             error_matrix(intensity_weight))
     d = np.ones_like(p)
     d[..., 3::3] = p[..., 3::3]
     d = d.ravel()

@@ -200,8 +200,8 @@ def radiance_jacobian_row(p, c, dxy, dz, uz, out):
 @njit(parallel=True, cache=True, fastmath=False)
 def _eval_shared(p, u, v, times_uz, out):
     for s in prange(u.shape[0]):
-        dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-        dz = u[s, 2] * v[s, 2]
+        dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+        dz = float(u[s, 2]) * v[s, 2]
         w = u[s, 2] if times_uz else 1.0
         for c in range(3):
             out[s, c] = brdf_value(p, c, dxy, dz) * w
@@ -210,8 +210,8 @@ def _eval_shared(p, u, v, times_uz, out):
 @njit(parallel=True, cache=True, fastmath=False)
 def _eval_per_sample(p, u, v, times_uz, out):
     for s in prange(u.shape[0]):
-        dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-        dz = u[s, 2] * v[s, 2]
+        dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+        dz = float(u[s, 2]) * v[s, 2]
         w = u[s, 2] if times_uz else 1.0
         for c in range(3):
             out[s, c] = brdf_value(p[s], c, dxy, dz) * w
@@ -220,8 +220,8 @@ def _eval_per_sample(p, u, v, times_uz, out):
 @njit(parallel=True, cache=True, fastmath=False)
 def _jacobian_shared(p, u, v, out):
     for s in prange(u.shape[0]):
-        dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-        dz = u[s, 2] * v[s, 2]
+        dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+        dz = float(u[s, 2]) * v[s, 2]
         for c in range(3):
             radiance_jacobian_row(p, c, dxy, dz, u[s, 2], out[s, c])
 

@@ -12,7 +12,8 @@ Steps (``MaterialFit.timings`` keys)
     pfa      seed 7.1: bases refined on up to ``pfa_subset`` lumitexels per cluster, everything
              re-projected; a cluster keeps its refined basis only if the error over all of its
              lumitexels went down (so F-RMS <= P-RMS by construction)
-    rms      the four RMS figures over all samples
+    rms      1-RMS (one pass over all samples); C-, P- and F-RMS come out of the projection
+             kernel (plain normal equations accumulated next to the weighted ones)
 
 Lumitexels without samples: cluster as above, weight 1 on the cluster's own BRDF (basis slot 0).
 """
@@ -51,9 +52,9 @@ class MaterialFitConfig:
     """Seed 6.1: lumitexels per cluster for the final refit."""
     basis_size: int = 6
     """m: at most this many basis BRDFs per cluster (own, 2 variants, neighbours, similar)."""
-    pfa_iterations: int = 50
+    pfa_iterations: int = 40
     """Objective evaluations of the PFA refinement per cluster (0 disables PFA)."""
-    pfa_subset: int = 2000
+    pfa_subset: int = 1500
     """Lumitexels per cluster used by the PFA refinement."""
     seed: int = 0
     """Seed of every random choice (same input and seed -> same output)."""
@@ -239,12 +240,12 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     t = time.perf_counter()
     report("project", 0.0)
     basis, nbasis = pj.build_bases(params, cluster, texel, cfg.basis_size, cfg.variant_delta)
-    weights = pj.project(basis, nbasis, cluster, offsets, u, v, r, None, cfg.intensity_weight)
+    weights, sse = pj.project(basis, nbasis, cluster, offsets, u, v, r, None, cfg.intensity_weight,
+                              return_sse=True)
+    sse_proj = sse[:, 0]
+    rms_proj = ft.rms_of(sse_proj.sum(), n_samples)
+    rms_clusters = ft.rms_of(sse[:, 1].sum(), n_samples)  # slot 0 is the cluster BRDF
     timings["project"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    rms_proj, sse_proj = _rms(basis, weights, cluster, offsets, u, v, r, n_samples)
-    timings["rms"] = time.perf_counter() - t
 
     t = time.perf_counter()
     rms_pfa = rms_proj
@@ -259,9 +260,9 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
             m = int(nbasis[k])
             new_basis[k, :m], _ = pj.refine_basis(basis[k, :m], offsets, u, v, r, members,
                                                   cfg.pfa_iterations, cfg.intensity_weight)
-        new_weights = pj.project(new_basis, nbasis, cluster, offsets, u, v, r, None,
-                                 cfg.intensity_weight)
-        sse_new = ft.assigned_sse(new_basis, new_weights, cluster, offsets, u, v, r, None, 1.0)
+        new_weights, sse = pj.project(new_basis, nbasis, cluster, offsets, u, v, r, None,
+                                      cfg.intensity_weight, return_sse=True)
+        sse_new = sse[:, 0]
         n_c = params.shape[0]
         better = (np.bincount(cluster, sse_new, minlength=n_c)
                   < np.bincount(cluster, sse_proj, minlength=n_c))
@@ -275,8 +276,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     single = _pad_lobes(clus.single, lobes)
     ones = np.ones((n_lum, 1), np.float32)
     rms_single, _ = _rms(single[None, None], ones, np.zeros(n_lum, np.int32), offsets, u, v, r, n_samples)
-    rms_clusters, _ = _rms(params[:, None], ones, cluster, offsets, u, v, r, n_samples)
-    timings["rms"] += time.perf_counter() - t
+    timings["rms"] = time.perf_counter() - t
     timings["total"] = sum(timings.values())
     report("done", 1.0)
     return MaterialFit(

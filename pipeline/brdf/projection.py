@@ -155,13 +155,18 @@ def nnls_batch(a, b) -> np.ndarray:
 
 # --------------------------------------------------------------------------- projection
 @njit(parallel=True, cache=True, fastmath=False)
-def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, out):
+def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, out, sse):
+    """NNLS weights ``out`` (n_sel, B) and plain SSEs ``sse`` (n_sel, 2): [:, 0] with the NNLS
+    weights, [:, 1] with weight 1 on basis slot 0 (the cluster BRDF) - both from plain normal
+    equations accumulated alongside the M-weighted ones, so the RMS figures need no extra pass."""
     bmax = basis.shape[1]
     n_sel = sel.shape[0]
     nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
     for blk in prange(nb):
         ata = np.zeros((bmax, bmax))
         atb = np.zeros(bmax)
+        gram = np.zeros((bmax, bmax))  # plain A^T A and A^T r for the SSE
+        gr = np.zeros(bmax)
         vals = np.zeros((bmax, 3))
         mv = np.zeros((bmax, 3))
         x, z, w, b = np.zeros(bmax), np.zeros(bmax), np.zeros(bmax), np.zeros(bmax)
@@ -173,16 +178,23 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, out):
             m = nbasis[k]
             for j in range(bmax):
                 out[li, j] = 0.0
+            sse[li, 0] = 0.0
+            sse[li, 1] = 0.0
             if offsets[lum + 1] == offsets[lum]:
                 out[li, 0] = 1.0  # no samples: the cluster's own BRDF
                 continue
+            rr = 0.0
             for j in range(m):
                 atb[j] = 0.0
+                gr[j] = 0.0
                 for i in range(m):
                     ata[j, i] = 0.0
+                    gram[j, i] = 0.0
             for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = u[s, 0] * v[s, 0] + u[s, 1] * v[s, 1]
-                dz = u[s, 2] * v[s, 2]
+                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+                dz = float(u[s, 2]) * v[s, 2]
+                r0, r1, r2 = float(r[s, 0]), float(r[s, 1]), float(r[s, 2])  # no float32 squares
+                rr += r0 * r0 + r1 * r1 + r2 * r2
                 for j in range(m):
                     for c in range(3):
                         vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
@@ -190,18 +202,28 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, out):
                     for c in range(3):
                         mv[j, c] = mat[c, 0] * vals[j, 0] + mat[c, 1] * vals[j, 1] + mat[c, 2] * vals[j, 2]
                     atb[j] += mv[j, 0] * r[s, 0] + mv[j, 1] * r[s, 1] + mv[j, 2] * r[s, 2]
+                    gr[j] += vals[j, 0] * r[s, 0] + vals[j, 1] * r[s, 1] + vals[j, 2] * r[s, 2]
                     for i in range(j + 1):
                         q = mv[j, 0] * vals[i, 0] + mv[j, 1] * vals[i, 1] + mv[j, 2] * vals[i, 2]
+                        g = vals[j, 0] * vals[i, 0] + vals[j, 1] * vals[i, 1] + vals[j, 2] * vals[i, 2]
                         ata[j, i] += q
+                        gram[j, i] += g
                         if i != j:
                             ata[i, j] += q
+                            gram[i, j] += g
             nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+            e = rr
             for j in range(m):
                 out[li, j] = x[j]
+                e -= 2.0 * x[j] * gr[j]
+                for i in range(m):
+                    e += x[j] * gram[j, i] * x[i]
+            sse[li, 0] = max(e, 0.0)
+            sse[li, 1] = max(rr - 2.0 * gr[0] + gram[0, 0], 0.0)
 
 
 def project(basis, nbasis, cluster, offsets, u, v, r, sel=None,
-            intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT) -> np.ndarray:
+            intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, return_sse: bool = False):
     """Eq. 7: non-negative basis weights of every (selected) lumitexel.
 
     Parameters
@@ -210,18 +232,23 @@ def project(basis, nbasis, cluster, offsets, u, v, r, sel=None,
     nbasis : (C,) int number of valid basis BRDFs per cluster
     cluster : (n_sel,) int cluster of each selected lumitexel
     sel : (n_sel,) int64 lumitexels (None = all)
+    return_sse : also return the plain (RGB, unweighted) SSE per lumitexel
 
     Returns
     -------
     weights : (n_sel, B) float32, zero beyond the cluster's basis size
+    sse : (n_sel, 2) float64, only with ``return_sse``: column 0 with the weights, column 1
+        with the cluster BRDF alone (weight 1 on slot 0)
     """
     sel = ft._sel(offsets, sel)
     u, v, r = ft._arrays(u, v, r)
     out = np.zeros((len(sel), basis.shape[1]), dtype=np.float32)
-    _project_kernel(np.ascontiguousarray(basis, dtype=np.float64), np.ascontiguousarray(nbasis, np.int64),
-                    np.ascontiguousarray(cluster, np.int32), sel, offsets, u, v, r,
-                    ft.error_matrix(intensity_weight), out)
-    return out
+    sse = np.zeros((len(sel), 2))
+    with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
+        _project_kernel(np.ascontiguousarray(basis, dtype=np.float64),
+                        np.ascontiguousarray(nbasis, np.int64), np.ascontiguousarray(cluster, np.int32),
+                        sel, offsets, u, v, r, ft.error_matrix(intensity_weight), out, sse)
+    return (out, sse) if return_sse else out
 
 
 # --------------------------------------------------------------------------- basis
@@ -314,8 +341,13 @@ def refine_basis(basis_k, offsets, u, v, r, members, iterations: int = 30,
         sse, grad, _ = ft.combo_objective(p, w, offsets, u, v, r, members, intensity_weight)
         return sse, grad
 
-    # Gauss-Newton preconditioning at the start (weights of the start projection)
+    # Gauss-Newton preconditioning at the start (weights of the start projection), on a
+    # spread subset of the members: a preconditioner needs no precision, and the m 3 P square
+    # matrix costs (m 3 P)^2 per sample
     w0 = project(basis_k[None], nb, zeros, offsets, u, v, r, members, intensity_weight)
-    h = ft.combo_hessian(basis_k, w0, offsets, u, v, r, members, intensity_weight)
-    p, val, _ = ft.minimize_brdfs(objective, basis_k, maxeval=iterations, hessian=h)
+    step = max(1, len(members) // 200)
+    h = ft.combo_hessian(basis_k, w0[::step], offsets, u, v, r, members[::step], intensity_weight)
+    h *= len(members) / max(len(members[::step]), 1)
+    with ft.threads_for(ft.sample_count(offsets, members) * m):
+        p, val, _ = ft.minimize_brdfs(objective, basis_k, maxeval=iterations, hessian=h)
     return p, val

@@ -72,3 +72,26 @@ def test_auto_lobes_and_tiny_input():
     assert res.lobe_count in (1, 2)
     assert res.basis_params.shape[-1] == 1 + 3 * res.lobe_count
     assert res.rms_projected <= res.rms_clusters * 1.001
+
+
+def test_automatic_material_count(data):
+    cfg = mt.MaterialFitConfig(materials=None, subset_size=2000, refit_size=3000, pfa_iterations=0)
+    res = mt.fit_materials(data.offsets, data.u, data.v, data.r, data.texel, cfg)
+    assert 3 <= len(res.cluster_params) <= 12
+    for m in range(3):
+        dom = [k for k in range(len(res.cluster_params))
+               if np.bincount(data.material[res.cluster == k], minlength=3).argmax() == m]
+        assert np.isin(res.cluster[data.material == m], dom).mean() >= 0.95
+    assert res.rms_pfa == res.rms_projected  # PFA disabled
+
+
+def test_single_material_with_clipped_highlights_converges():
+    # a DiLiGenT-like case: one glossy material, many samples per lumitexel, clipped highlights
+    d = sy.make_lumitexels(sy.MATERIAL_LIBRARY["red plastic"][None], width=12, height=12,
+                           samples=80, seed=8)
+    r = np.minimum(d.r, np.float32(0.3))
+    assert (r < d.r).mean() > 0.01  # highlights really are clipped
+    cfg = mt.MaterialFitConfig(subset_size=100, pfa_iterations=10, pfa_subset=100)
+    res = mt.fit_materials(d.offsets, d.u, d.v, r, d.texel, cfg)
+    assert np.isfinite(res.rms_projected) and res.rms_projected < res.rms_single
+    assert np.all(np.isfinite(res.basis_params)) and np.all(res.weights >= 0)

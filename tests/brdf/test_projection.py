@@ -65,3 +65,20 @@ def test_pfa_does_not_increase_error():
     before, _, _ = ft.combo_objective(basis, w, d.offsets, d.u, d.v, d.r)
     refined, after = pj.refine_basis(basis, d.offsets, d.u, d.v, d.r, members, iterations=60)
     assert after < 0.5 * before
+
+
+def test_projection_sse_matches_direct_evaluation():
+    d = sy.make_lumitexels(2, width=16, height=16, empty_fraction=0.05, seed=5)
+    params = np.stack([sy.MATERIAL_LIBRARY["red plastic"], sy.MATERIAL_LIBRARY["blue matte"]])
+    cluster = (d.material % 2).astype(np.int32)
+    basis, nb = pj.build_bases(params, cluster, d.texel, basis_size=4)
+    w, sse = pj.project(basis, nb, cluster, d.offsets, d.u, d.v, d.r, return_sse=True)
+    direct = ft.assigned_sse(basis, w, cluster, d.offsets, d.u, d.v, d.r)
+    own = ft.assigned_sse(basis[:, :1], np.ones((len(cluster), 1)), cluster, d.offsets, d.u, d.v, d.r)
+    # the kernel's SSE comes from normal equations (r^T r - 2 x^T A^T r + x^T A^T A x): it
+    # cancels, so tiny per-lumitexel SSEs carry an absolute error ~1e-9 of the signal energy;
+    # the returned weights are float32 as well
+    np.testing.assert_allclose(sse[:, 0], direct, rtol=1e-2, atol=1e-6)
+    np.testing.assert_allclose(sse[:, 1], own, rtol=1e-2, atol=1e-6)
+    np.testing.assert_allclose(sse.sum(0), [direct.sum(), own.sum()], rtol=1e-5)
+    assert np.all(sse[:, 0] <= sse[:, 1] * (1 + 1e-9) + 1e-12)

@@ -46,7 +46,7 @@ from . import usdio
 log = logging.getLogger("svbrdf")
 
 #: Every stage in pipeline order. A stage whose module is absent is not part of the pipeline yet.
-STAGE_ORDER = ("capture", "mesh", "hdr", "meshprep", "poses", "lumitexels", "fit", "asset")
+STAGE_ORDER = ("capture", "mesh", "hdr", "meshprep", "poses", "lights", "lumitexels", "fit", "asset")
 PAYLOAD = "payload.usda"
 DIGEST_FILE = ".digest"
 

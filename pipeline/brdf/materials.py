@@ -68,6 +68,10 @@ class MaterialFitConfig:
     """Cap on the number of clusters in automatic mode."""
     variant_delta: float = 0.2
     """Relative rho_d / N change of the two variant BRDFs in each basis."""
+    projection_ridge: float = 0.01
+    """Ridge of the projection (eq. 7) towards the cluster's own BRDF, relative to each
+    lumitexel's normal matrix: keeps weights bounded where a few samples cannot pin them
+    (0 = plain NNLS, the seed's)."""
     refit_evals: int = 40
     """Objective evaluations of warm-started refits during clustering."""
     final_evals: int = 150
@@ -241,7 +245,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     report("project", 0.0)
     basis, nbasis = pj.build_bases(params, cluster, texel, cfg.basis_size, cfg.variant_delta)
     weights, sse = pj.project(basis, nbasis, cluster, offsets, u, v, r, None, cfg.intensity_weight,
-                              return_sse=True)
+                              return_sse=True, ridge=cfg.projection_ridge)
     sse_proj = sse[:, 0]
     rms_proj = ft.rms_of(sse_proj.sum(), n_samples)
     rms_clusters = ft.rms_of(sse[:, 1].sum(), n_samples)  # slot 0 is the cluster BRDF
@@ -259,9 +263,9 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
                 continue
             m = int(nbasis[k])
             new_basis[k, :m], _ = pj.refine_basis(basis[k, :m], offsets, u, v, r, members,
-                                                  cfg.pfa_iterations, cfg.intensity_weight)
+                                                  cfg.pfa_iterations, cfg.intensity_weight, cfg.projection_ridge)
         new_weights, sse = pj.project(new_basis, nbasis, cluster, offsets, u, v, r, None,
-                                      cfg.intensity_weight, return_sse=True)
+                                      cfg.intensity_weight, return_sse=True, ridge=cfg.projection_ridge)
         sse_new = sse[:, 0]
         n_c = params.shape[0]
         better = (np.bincount(cluster, sse_new, minlength=n_c)

@@ -155,7 +155,7 @@ def nnls_batch(a, b) -> np.ndarray:
 
 # --------------------------------------------------------------------------- projection
 @njit(parallel=True, cache=True, fastmath=False)
-def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, out, sse):
+def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, out, sse):
     """NNLS weights ``out`` (n_sel, B) and plain SSEs ``sse`` (n_sel, 2): [:, 0] with the NNLS
     weights, [:, 1] with weight 1 on basis slot 0 (the cluster BRDF) - both from plain normal
     equations accumulated alongside the M-weighted ones, so the RMS figures need no extra pass."""
@@ -211,6 +211,17 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, out, sse
                         if i != j:
                             ata[i, j] += q
                             gram[i, j] += g
+            # Ridge towards the cluster BRDF (weight 1 on slot 0), scaled to the lumitexel's own
+            # normal matrix: a few samples cannot pin m weights, and without it a basis BRDF
+            # that is ~0 at every sampled direction gets an unbounded weight which then
+            # explodes under new lights and views.
+            reg = 0.0
+            for j in range(m):
+                reg += ata[j, j]
+            reg *= ridge / m
+            for j in range(m):
+                ata[j, j] += reg
+            atb[0] += reg
             nnls_normal(ata, atb, m, x, passive, z, w, a, b)
             e = rr
             for j in range(m):
@@ -222,8 +233,13 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, out, sse
             sse[li, 1] = max(rr - 2.0 * gr[0] + gram[0, 0], 0.0)
 
 
+#: Default ridge of the projection (relative to the mean diagonal of each lumitexel's normal matrix).
+DEFAULT_RIDGE = 0.01
+
+
 def project(basis, nbasis, cluster, offsets, u, v, r, sel=None,
-            intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, return_sse: bool = False):
+            intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, return_sse: bool = False,
+            ridge: float = DEFAULT_RIDGE):
     """Eq. 7: non-negative basis weights of every (selected) lumitexel.
 
     Parameters
@@ -233,6 +249,8 @@ def project(basis, nbasis, cluster, offsets, u, v, r, sel=None,
     cluster : (n_sel,) int cluster of each selected lumitexel
     sel : (n_sel,) int64 lumitexels (None = all)
     return_sse : also return the plain (RGB, unweighted) SSE per lumitexel
+    ridge : Tikhonov weight pulling the weights towards (1, 0, ..., 0) (the cluster BRDF),
+        relative to the mean diagonal of each lumitexel's normal matrix; 0 = plain NNLS
 
     Returns
     -------
@@ -247,7 +265,7 @@ def project(basis, nbasis, cluster, offsets, u, v, r, sel=None,
     with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
         _project_kernel(np.ascontiguousarray(basis, dtype=np.float64),
                         np.ascontiguousarray(nbasis, np.int64), np.ascontiguousarray(cluster, np.int32),
-                        sel, offsets, u, v, r, ft.error_matrix(intensity_weight), out, sse)
+                        sel, offsets, u, v, r, ft.error_matrix(intensity_weight), float(ridge), out, sse)
     return (out, sse) if return_sse else out
 
 
@@ -318,7 +336,7 @@ def build_bases(cluster_params, cluster, texel, basis_size: int = 6, delta: floa
 
 
 def refine_basis(basis_k, offsets, u, v, r, members, iterations: int = 30,
-                 intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT):
+                 intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, ridge: float = DEFAULT_RIDGE):
     """PFA (eq. 8): optimise a cluster's m basis BRDFs, re-projecting inside every evaluation.
 
     Parameters
@@ -337,14 +355,14 @@ def refine_basis(basis_k, offsets, u, v, r, members, iterations: int = 30,
     nb = np.array([m], np.int64)
 
     def objective(p):
-        w = project(p[None], nb, zeros, offsets, u, v, r, members, intensity_weight)
+        w = project(p[None], nb, zeros, offsets, u, v, r, members, intensity_weight, ridge=ridge)
         sse, grad, _ = ft.combo_objective(p, w, offsets, u, v, r, members, intensity_weight)
         return sse, grad
 
     # Gauss-Newton preconditioning at the start (weights of the start projection), on a
     # spread subset of the members: a preconditioner needs no precision, and the m 3 P square
     # matrix costs (m 3 P)^2 per sample
-    w0 = project(basis_k[None], nb, zeros, offsets, u, v, r, members, intensity_weight)
+    w0 = project(basis_k[None], nb, zeros, offsets, u, v, r, members, intensity_weight, ridge=ridge)
     step = max(1, len(members) // 200)
     h = ft.combo_hessian(basis_k, w0[::step], offsets, u, v, r, members[::step], intensity_weight)
     h *= len(members) / max(len(members[::step]), 1)

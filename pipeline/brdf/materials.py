@@ -68,6 +68,10 @@ class MaterialFitConfig:
     """Cap on the number of clusters in automatic mode."""
     variant_delta: float = 0.2
     """Relative rho_d / N change of the two variant BRDFs in each basis."""
+    projection_radius: int = 2
+    """Spatial pooling of the projection: each texel's weights also fit the samples of its
+    same-cluster neighbours within this many texels (Gaussian weights, sigma = radius / 2).
+    0 = the seed's per-lumitexel projection. See :func:`projection.project_pooled`."""
     projection_ridge: float = 0.01
     """Ridge of the projection (eq. 7) towards the cluster's own BRDF, relative to each
     lumitexel's normal matrix: keeps weights bounded where a few samples cannot pin them
@@ -144,9 +148,35 @@ def _fill_empty(cluster, counts, texel):
     return out
 
 
-def _assign_all(params, offsets, u, v, r, counts, texel, cfg):
+def nearest_measured(position, counts):
+    """For every lumitexel without samples, the index of the nearest (3D) one with samples.
+
+    Parameters
+    ----------
+    position : (L, 3) float surface positions; counts : (L,) samples per lumitexel.
+
+    Returns
+    -------
+    empty : (e,) int64 lumitexels without samples; source : (e,) int64 their nearest measured
+        lumitexel (texture space would cross UV seams; the surface does not).
+    """
+    from scipy.spatial import cKDTree
+
+    empty = np.flatnonzero(counts == 0)
+    measured = np.flatnonzero(counts > 0)
+    if len(empty) == 0 or len(measured) == 0:
+        return empty[:0], empty[:0]
+    _, nearest = cKDTree(np.asarray(position, dtype=np.float64)[measured]).query(
+        np.asarray(position, dtype=np.float64)[empty])
+    return empty, measured[nearest]
+
+
+def _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill=None):
     err = ft.lumitexel_errors(params, offsets, u, v, r, None, cfg.intensity_weight)
     cluster = np.argmin(err, axis=1).astype(np.int32)
+    if fill is not None and len(fill[0]):
+        cluster[fill[0]] = cluster[fill[1]]
+        return cluster
     return _fill_empty(cluster, counts, texel)
 
 
@@ -166,7 +196,7 @@ def _rms(basis, weights, cluster, offsets, u, v, r, n_samples):
 
 
 def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialFitConfig(),
-                  progress=None) -> MaterialFit:
+                  progress=None, position=None) -> MaterialFit:
     """Fit spatially varying materials to lumitexels (seed sections 5 - 7).
 
     Parameters
@@ -176,6 +206,9 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     texel : (L, 2) int32 (column, row) of each lumitexel
     config : MaterialFitConfig
     progress : optional callable(step_name: str, fraction: float)
+    position : (L, 3) float, optional surface positions: lumitexels without samples then take
+        the cluster and weights of the nearest measured lumitexel on the surface (else of a
+        texel 4-neighbour, else cluster 0 with its own BRDF)
 
     Returns
     -------
@@ -188,6 +221,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     n_lum = len(offsets) - 1
     counts = np.diff(offsets)
     n_samples = int(offsets[-1])
+    fill = nearest_measured(position, counts) if position is not None else None
     timings = {}
     auto_lobes = cfg.lobes == "auto"
     k_cluster = 1 if auto_lobes else int(cfg.lobes)
@@ -214,7 +248,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     t = time.perf_counter()
     report("assign", 0.0)
     params = clus.params.copy()
-    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg)
+    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
     timings["assign"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -238,14 +272,22 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         refined.append(best)
     lobes = max(lf.lobe_count(p) for p in refined)
     params = np.stack([_pad_lobes(p, lobes) for p in refined])
-    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg)
+    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
     timings["refit"] = time.perf_counter() - t
 
     t = time.perf_counter()
     report("project", 0.0)
     basis, nbasis = pj.build_bases(params, cluster, texel, cfg.basis_size, cfg.variant_delta)
-    weights, sse = pj.project(basis, nbasis, cluster, offsets, u, v, r, None, cfg.intensity_weight,
+    pool = pj.texel_neighbours(texel, cfg.projection_radius) if cfg.projection_radius > 0 else None
+
+    def project_all(current_basis):
+        if pool is None:
+            return pj.project(current_basis, nbasis, cluster, offsets, u, v, r, None, cfg.intensity_weight,
                               return_sse=True, ridge=cfg.projection_ridge)
+        return pj.project_pooled(current_basis, nbasis, cluster, offsets, u, v, r, pool[0], pool[1],
+                                 cfg.intensity_weight, cfg.projection_ridge)
+
+    weights, sse = project_all(basis)
     sse_proj = sse[:, 0]
     rms_proj = ft.rms_of(sse_proj.sum(), n_samples)
     rms_clusters = ft.rms_of(sse[:, 1].sum(), n_samples)  # slot 0 is the cluster BRDF
@@ -264,8 +306,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
             m = int(nbasis[k])
             new_basis[k, :m], _ = pj.refine_basis(basis[k, :m], offsets, u, v, r, members,
                                                   cfg.pfa_iterations, cfg.intensity_weight, cfg.projection_ridge)
-        new_weights, sse = pj.project(new_basis, nbasis, cluster, offsets, u, v, r, None,
-                                      cfg.intensity_weight, return_sse=True, ridge=cfg.projection_ridge)
+        new_weights, sse = project_all(new_basis)
         sse_new = sse[:, 0]
         n_c = params.shape[0]
         better = (np.bincount(cluster, sse_new, minlength=n_c)
@@ -282,6 +323,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     rms_single, _ = _rms(single[None, None], ones, np.zeros(n_lum, np.int32), offsets, u, v, r, n_samples)
     timings["rms"] = time.perf_counter() - t
     timings["total"] = sum(timings.values())
+    if fill is not None and len(fill[0]):  # unmeasured texels: the nearest measured one's BRDF
+        weights[fill[0]] = weights[fill[1]]
     report("done", 1.0)
     return MaterialFit(
         cluster=cluster, basis_params=basis.astype(np.float32), weights=weights,

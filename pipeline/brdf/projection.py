@@ -233,6 +233,177 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
             sse[li, 1] = max(rr - 2.0 * gr[0] + gram[0, 0], 0.0)
 
 
+@njit(parallel=True, cache=True, fastmath=False)
+def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ata_all, atb_all):
+    """M-weighted normal equations ``ata_all (n_sel, B, B)``, ``atb_all (n_sel, B)`` per lumitexel."""
+    bmax = basis.shape[1]
+    n_sel = sel.shape[0]
+    nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
+    for blk in prange(nb):
+        vals = np.zeros((bmax, 3))
+        mv = np.zeros((bmax, 3))
+        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
+            lum = sel[li]
+            k = cluster[li]
+            m = nbasis[k]
+            for s in range(offsets[lum], offsets[lum + 1]):
+                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]
+                dz = float(u[s, 2]) * v[s, 2]
+                for j in range(m):
+                    for c in range(3):
+                        vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
+                for j in range(m):
+                    for c in range(3):
+                        mv[j, c] = mat[c, 0] * vals[j, 0] + mat[c, 1] * vals[j, 1] + mat[c, 2] * vals[j, 2]
+                    atb_all[li, j] += mv[j, 0] * r[s, 0] + mv[j, 1] * r[s, 1] + mv[j, 2] * r[s, 2]
+                    for i in range(j + 1):
+                        q = mv[j, 0] * vals[i, 0] + mv[j, 1] * vals[i, 1] + mv[j, 2] * vals[i, 2]
+                        ata_all[li, j, i] += q
+                        if i != j:
+                            ata_all[li, i, j] += q
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights, ridge, out):
+    """NNLS per lumitexel on its normal equations plus its same-cluster neighbours' (weighted)."""
+    n_sel, bmax = atb_all.shape
+    nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
+    for blk in prange(nb):
+        ata = np.zeros((bmax, bmax))
+        atb = np.zeros(bmax)
+        x, z, w, b = np.zeros(bmax), np.zeros(bmax), np.zeros(bmax), np.zeros(bmax)
+        a = np.zeros((bmax, bmax))
+        passive = np.zeros(bmax, np.bool_)
+        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
+            k = cluster[li]
+            m = nbasis[k]
+            for j in range(m):
+                atb[j] = atb_all[li, j]
+                for i in range(m):
+                    ata[j, i] = ata_all[li, j, i]
+            for q in range(neighbours.shape[1]):
+                other = neighbours[li, q]
+                if other < 0 or cluster[other] != k:
+                    continue
+                wq = nweights[q]
+                for j in range(m):
+                    atb[j] += wq * atb_all[other, j]
+                    for i in range(m):
+                        ata[j, i] += wq * ata_all[other, j, i]
+            reg = 0.0
+            for j in range(m):
+                reg += ata[j, j]
+            for j in range(bmax):
+                out[li, j] = 0.0
+            if reg <= 0.0:
+                out[li, 0] = 1.0  # nothing measured here or around: the cluster's own BRDF
+                continue
+            reg *= ridge / m
+            for j in range(m):
+                ata[j, j] += reg
+            atb[0] += reg
+            nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+            for j in range(m):
+                out[li, j] = x[j]
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
+    """Plain SSE per lumitexel with its weights (column 0) and with the cluster BRDF alone (1)."""
+    n_sel = sel.shape[0]
+    nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
+    for blk in prange(nb):
+        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
+            lum = sel[li]
+            k = cluster[li]
+            m = nbasis[k]
+            e0 = 0.0
+            e1 = 0.0
+            for s in range(offsets[lum], offsets[lum + 1]):
+                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]
+                dz = float(u[s, 2]) * v[s, 2]
+                for c in range(3):
+                    own = lf.brdf_value(basis[k, 0], c, dxy, dz) * u[s, 2]
+                    pred = weights[li, 0] * own
+                    for j in range(1, m):
+                        pred += weights[li, j] * lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
+                    e0 += (pred - r[s, c]) ** 2
+                    e1 += (own - r[s, c]) ** 2
+            sse[li, 0] = e0
+            sse[li, 1] = e1
+
+
+def texel_neighbours(texel, radius: int):
+    """Texels within a ``(2 radius + 1)^2`` window of every lumitexel's texel, and Gaussian weights.
+
+    Parameters
+    ----------
+    texel : (n, 2) int (column, row) of each lumitexel.
+    radius : int >= 1.
+
+    Returns
+    -------
+    neighbours : (n, K) int64 lumitexel index of each window position (-1 where no lumitexel),
+        the centre excluded.
+    weights : (K,) float64, ``exp(-d^2 / (2 (radius/2)^2))`` of each window position.
+    """
+    texel = np.asarray(texel, dtype=np.int64)
+    width = int(texel[:, 0].max()) + 2 * radius + 2 if len(texel) else 1
+    key = (texel[:, 1] + radius) * width + texel[:, 0] + radius
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    steps = [(dx, dy) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1) if dx or dy]
+    neighbours = np.full((len(texel), len(steps)), -1, dtype=np.int64)
+    sigma = max(radius / 2.0, 0.5)
+    weights = np.array([np.exp(-(dx * dx + dy * dy) / (2 * sigma * sigma)) for dx, dy in steps])
+    for q, (dx, dy) in enumerate(steps):
+        want = key + dy * width + dx
+        pos = np.minimum(np.searchsorted(skey, want), max(len(skey) - 1, 0))
+        found = skey[pos] == want
+        neighbours[found, q] = order[pos[found]]
+    return neighbours, weights
+
+
+def project_pooled(basis, nbasis, cluster, offsets, u, v, r, neighbours, neighbour_weights,
+                   intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, ridge: float = None):
+    """Eq. 7 with spatial pooling: each lumitexel's weights fit its own samples and, with
+    ``neighbour_weights``, those of its same-cluster texel neighbours.
+
+    A lumitexel has a handful of samples (often ~7 for 6 basis weights), too few to pin its
+    weights away from the sampled directions; the material varies smoothly, so adding the
+    normal equations of the texels around it (weighted, same cluster only) conditions the
+    problem without blurring across materials. Texels without samples get their neighbours'.
+
+    Parameters
+    ----------
+    neighbours : (L, K) int64 from :func:`texel_neighbours` (all lumitexels, sel = all).
+    neighbour_weights : (K,) float.
+
+    Returns
+    -------
+    weights : (L, B) float32
+    sse : (L, 2) float64 as in :func:`project` (plain SSE with the weights / with slot 0 alone).
+    """
+    ridge = DEFAULT_RIDGE if ridge is None else ridge
+    sel = ft._sel(offsets, None)
+    u, v, r = ft._arrays(u, v, r)
+    n_sel, bmax = len(sel), basis.shape[1]
+    basis = np.ascontiguousarray(basis, dtype=np.float64)
+    nbasis = np.ascontiguousarray(nbasis, np.int64)
+    cluster = np.ascontiguousarray(cluster, np.int32)
+    ata = np.zeros((n_sel, bmax, bmax))
+    atb = np.zeros((n_sel, bmax))
+    weights = np.zeros((n_sel, bmax))
+    sse = np.zeros((n_sel, 2))
+    with ft.threads_for(ft.sample_count(offsets, sel) * bmax):
+        _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
+                                 ft.error_matrix(intensity_weight), ata, atb)
+        _pooled_solve_kernel(ata, atb, cluster, nbasis, np.ascontiguousarray(neighbours, np.int64),
+                             np.ascontiguousarray(neighbour_weights, np.float64), float(ridge), weights)
+        _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse)
+    return weights.astype(np.float32), sse
+
+
 #: Default ridge of the projection (relative to the mean diagonal of each lumitexel's normal matrix).
 DEFAULT_RIDGE = 0.01
 

@@ -34,7 +34,8 @@ def test_shapes_and_weights(fit, data):
         assert np.all(fit.basis_params[k, m:] == 0)
         assert np.all(fit.weights[fit.cluster == k, m:] == 0)
     empty = np.diff(data.offsets) == 0
-    assert empty.any() and np.all(fit.weights[empty, 0] == 1)
+    # unmeasured lumitexels borrow their neighbours' weights (pooled projection), never zero
+    assert empty.any() and np.all(fit.weights[empty].sum(axis=1) > 0.5)
     assert "select" in fit.steps and "pfa" in fit.steps
     json.dumps(fit.to_dict())
 

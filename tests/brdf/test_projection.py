@@ -37,7 +37,7 @@ def test_projection_recovers_mixture_weights():
     for j in range(2):  # rendering the mixture: linear in the weights
         rj = sy.render_lumitexels(np.broadcast_to(basis[j], per_lum.shape), d.offsets, d.u, d.v)
         r += rj * np.repeat(w_true[:, j], np.diff(d.offsets))[:, None]
-    w = pj.project(basis[None], np.array([2]), np.zeros(400, np.int32), d.offsets, d.u, d.v, r)
+    w = pj.project(basis[None], np.array([2]), np.zeros(400, np.int32), d.offsets, d.u, d.v, r, ridge=0.0)
     np.testing.assert_allclose(w, w_true, atol=2e-4)
 
 
@@ -61,7 +61,7 @@ def test_pfa_does_not_increase_error():
     base[:, 3] *= 1.3  # a wrong basis leaves room for refinement
     basis = np.stack([base, base * [1.2, 1, 1, 1.2]])
     members = np.arange(400)
-    w = pj.project(basis[None], np.array([2]), np.zeros(400, np.int32), d.offsets, d.u, d.v, d.r)
+    w = pj.project(basis[None], np.array([2]), np.zeros(400, np.int32), d.offsets, d.u, d.v, d.r, ridge=0.0)
     before, _, _ = ft.combo_objective(basis, w, d.offsets, d.u, d.v, d.r)
     refined, after = pj.refine_basis(basis, d.offsets, d.u, d.v, d.r, members, iterations=60)
     assert after < 0.5 * before
@@ -72,7 +72,7 @@ def test_projection_sse_matches_direct_evaluation():
     params = np.stack([sy.MATERIAL_LIBRARY["red plastic"], sy.MATERIAL_LIBRARY["blue matte"]])
     cluster = (d.material % 2).astype(np.int32)
     basis, nb = pj.build_bases(params, cluster, d.texel, basis_size=4)
-    w, sse = pj.project(basis, nb, cluster, d.offsets, d.u, d.v, d.r, return_sse=True)
+    w, sse = pj.project(basis, nb, cluster, d.offsets, d.u, d.v, d.r, return_sse=True, ridge=0.0)
     direct = ft.assigned_sse(basis, w, cluster, d.offsets, d.u, d.v, d.r)
     own = ft.assigned_sse(basis[:, :1], np.ones((len(cluster), 1)), cluster, d.offsets, d.u, d.v, d.r)
     # the kernel's SSE comes from normal equations (r^T r - 2 x^T A^T r + x^T A^T A x): it
@@ -82,3 +82,31 @@ def test_projection_sse_matches_direct_evaluation():
     np.testing.assert_allclose(sse[:, 1], own, rtol=1e-2, atol=1e-6)
     np.testing.assert_allclose(sse.sum(0), [direct.sum(), own.sum()], rtol=1e-5)
     assert np.all(sse[:, 0] <= sse[:, 1] * (1 + 1e-9) + 1e-12)
+
+
+def test_ridge_bounds_weights_of_unpinned_bases():
+    """A basis BRDF that is ~0 at every sampled direction must not get an unbounded weight."""
+    d = sy.make_lumitexels(1, width=10, height=10, samples=(3, 4), seed=3)
+    own = d.material_params[0]
+    sharp = own.copy()
+    sharp[:, 0] = 1e-6  # no diffuse part: zero wherever the lobe is not hit
+    sharp[:, 3] = 5000.0
+    basis = np.stack([own, sharp])[None]
+    plain = pj.project(basis, np.array([2]), np.zeros(100, np.int32), d.offsets, d.u, d.v, d.r, ridge=0.0)
+    ridged = pj.project(basis, np.array([2]), np.zeros(100, np.int32), d.offsets, d.u, d.v, d.r)
+    assert ridged.max() < 5.0
+    assert ridged.max() <= plain.max()
+
+
+def test_pooled_projection_uses_neighbours_and_fills_unmeasured():
+    d = sy.make_lumitexels(1, width=12, height=12, samples=(5, 8), empty_fraction=0.2, seed=4)
+    own = d.material_params[0]
+    basis = np.stack([own, own * [[1.2, 1, 1, 1]]])[None]
+    cluster = np.zeros(144, np.int32)
+    neighbours, weights = pj.texel_neighbours(d.texel, 1)
+    assert neighbours.shape == (144, 8) and (neighbours >= 0).sum() == 2 * (2 * 11 * 12) + 4 * 11 * 11
+    w, sse = pj.project_pooled(basis, np.array([2]), cluster, d.offsets, d.u, d.v, d.r, neighbours, weights)
+    empty = np.diff(d.offsets) == 0
+    assert empty.any() and np.all(w[empty].sum(axis=1) > 0.5)  # neighbours' weights, not zero
+    plain, sse_plain = pj.project(basis, np.array([2]), cluster, d.offsets, d.u, d.v, d.r, return_sse=True)
+    assert sse[:, 0].sum() >= sse_plain[:, 0].sum() * 0.999  # pooling trades training error for stability

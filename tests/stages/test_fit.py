@@ -1,0 +1,97 @@
+"""The fit stage on the shared captures: materials separated, albedo recovered, report written.
+
+The blob (three materials with variation, 1 % noise) and the DiLiGenT ball (one material,
+real photographs) run through ingest -> lumitexels (reduced density for CI time) -> fit.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pipeline import usdio
+from pipeline.brdf.materials import MaterialFitConfig
+from pipeline.cli import main
+from pipeline.runner import ObjectFolder, run_stage
+from pipeline.stages import lumitexels as lumitexel_stage
+
+REPORT_KEYS = ("lumitexels", "samples_per_lumitexel", "clusters", "basis", "rms_single",
+               "rms_clusters", "rms_projected", "rms_pfa", "timings", "cluster_params")
+
+
+def _prepared(manifest, out, density):
+    assert main(["-q", "ingest", str(manifest), "-o", str(out)]) == 0
+    folder = ObjectFolder(next(p for p in out.iterdir() if p.is_dir()))
+    run_stage(folder, "lumitexels", lumitexel_stage.Config(density=density))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def blob_folder(tmp_path_factory, blob_dir):
+    return _prepared(blob_dir / "capture.json", tmp_path_factory.mktemp("fit_blob"), density=0.3)
+
+
+@pytest.fixture(scope="module")
+def blob_truth(blob_dir):
+    return np.load(blob_dir / "truth.npz")
+
+
+def _truth_figures(folder, truth):
+    stage = folder.open_stage()
+    lumi = usdio.read_arrays(stage, usdio.pipeline_path(folder.name, "lumitexels"))
+    fit = usdio.read_arrays(stage, usdio.pipeline_path(folder.name, "fit"))
+    distance, nearest = cKDTree(truth["points"]).query(np.asarray(lumi["position"]))
+    near = distance < 0.002
+    material = truth["material"][nearest[near]]
+    cluster = np.asarray(fit["cluster"])[near]
+    n_clusters = fit["basis_params"].shape[0]
+    dominant = np.array([np.bincount(material[cluster == c], minlength=3).argmax() if (cluster == c).any() else -1
+                         for c in range(n_clusters)])
+    purity = [float((dominant[cluster[material == m]] == m).mean()) for m in range(3)]
+    basis = np.asarray(fit["basis_params"])
+    weights = np.asarray(fit["weights"])[near]
+    rho = np.einsum("lb,lbc->lc", weights, basis[cluster][:, :, :, 0])
+    true_rho = truth["rho_d"][nearest[near]]
+    albedo_error = float(np.median(np.abs(rho - true_rho) / true_rho))
+    return purity, albedo_error, n_clusters
+
+
+@pytest.mark.parametrize("materials", [3, None], ids=["materials3", "automatic"])
+def test_blob_materials_separated_and_albedo_recovered(blob_folder, blob_truth, materials, capsys):
+    result = run_stage(blob_folder, "fit", MaterialFitConfig(materials=materials), force=True)
+    purity, albedo_error, clusters = _truth_figures(blob_folder, blob_truth)
+    with capsys.disabled():
+        print(f"\nblob fit ({'|M|=3' if materials else 'automatic |M|'}): {clusters} clusters, "
+              f"purity {[round(p, 4) for p in purity]}, median albedo error {albedo_error:.4f}, "
+              f"1-RMS {result['figures']['rms_single']:.4g} C-RMS {result['figures']['rms_clusters']:.4g} "
+              f"P-RMS {result['figures']['rms_projected']:.4g} F-RMS {result['figures']['rms_pfa']:.4g}")
+    assert min(purity) >= 0.95
+    assert albedo_error <= 0.05
+    figures = result["figures"]
+    assert figures["rms_single"] > figures["rms_clusters"] > figures["rms_projected"] >= figures["rms_pfa"]
+    if materials:
+        assert clusters == 2 * materials - 1
+
+
+def test_fit_report_and_layer(blob_folder):
+    run_stage(blob_folder, "fit", MaterialFitConfig(materials=3))
+    report = json.loads((blob_folder.path / "report.json").read_text())
+    for key in REPORT_KEYS:
+        assert key in report, key
+    stage = blob_folder.open_stage()
+    prim = stage.GetPrimAtPath(usdio.pipeline_path("blob", "fit"))
+    figures = usdio.get_figures(prim)
+    assert figures["clusters"] == report["clusters"] and figures["rms_pfa"] == pytest.approx(report["rms_pfa"])
+    assert prim.GetAttribute("svbrdf:lobeCount").Get() == report["lobes"]
+    arrays = usdio.read_arrays(stage, usdio.pipeline_path("blob", "fit"))
+    assert arrays["weights"].shape[0] == report["lumitexels"] and np.all(np.asarray(arrays["weights"]) >= 0)
+
+
+def test_ball_fit_converges(tmp_path, ball_dir):
+    folder = _prepared(ball_dir / "capture.json", tmp_path, density=0.5)
+    result = run_stage(folder, "fit", MaterialFitConfig())
+    figures = result["figures"]
+    assert np.isfinite(figures["rms_pfa"])
+    assert figures["rms_projected"] < figures["rms_single"]

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import progress
 from .configs import add_config_options, config_from_args
 
 log = logging.getLogger("svbrdf")
@@ -76,7 +77,7 @@ def _evaluate(args) -> int:
     from .evaluate import evaluate_asset
 
     result = evaluate_asset(_asset_file(args.asset), args.heldout, args.output, supersampling=args.supersampling,
-                            progress=not args.quiet if hasattr(args, "quiet") else True)
+                            progress=not progress.QUIET)
     for shot in result["shots"]:
         print(f"{shot['shot']}: relighting error {shot['relight_error']:.4f}, PSNR {shot['psnr']:.1f} dB")
     print(f"mean relighting error {result['mean_relight_error']:.4f}  ({Path(args.output) / 'evaluate.json'})")
@@ -130,7 +131,7 @@ def run_demo(out: Path, force: bool = False, synth_config=None, materials: int |
         raise RuntimeError("demo: the pipeline failed (see above)")
     name = json.loads(manifest.read_text())["name"]
     asset = out / "assets" / name / f"{name}.usda"
-    evaluation = evaluate_asset(asset, capture_dir / "heldout.json", out / "evaluation")
+    evaluation = evaluate_asset(asset, capture_dir / "heldout.json", out / "evaluation", progress=not progress.QUIET)
     report = write_report(asset.parent, out / "evaluation")
     return {"asset": asset, "report": report, "evaluation": out / "evaluation" / "evaluate.json",
             "mean_relight_error": evaluation["mean_relight_error"]}

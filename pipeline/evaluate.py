@@ -237,16 +237,15 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
     heldout_manifest_path : manifest v1 of the photographs to reproduce.
     out_dir : folder for the renders, masks, comparison images and ``evaluate.json``.
     supersampling : k x k samples per pixel.
-    progress : show a tqdm bar (on stderr).
+    progress : show progress (a bar on a terminal, log lines otherwise).
 
     Returns
     -------
     dict, also written as ``out_dir/evaluate.json``: ``shots`` (per shot: relight_error, psnr,
     interior_blocks, file names), ``mean_relight_error``, ``mean_psnr``, inputs and settings.
     """
-    from tqdm import tqdm
-
     from .manifest import load_manifest
+    from .progress import progress as progress_bar
     from .render.asset import load_asset
     from .render.renderer import Geometry
 
@@ -255,8 +254,11 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
     capture = load_manifest(heldout_manifest_path)
     asset = load_asset(asset_stage_path)
     geometry = Geometry.from_asset(asset)
-    shots = [evaluate_shot(asset, geometry, shot, capture, out_dir, supersampling)
-             for shot in tqdm(capture.shots, desc="evaluate", unit="shot", disable=not progress)]
+    shots = []
+    with progress_bar(len(capture.shots), "evaluate", enabled=progress) as bar:
+        for shot in capture.shots:
+            shots.append(evaluate_shot(asset, geometry, shot, capture, out_dir, supersampling))
+            bar.update()
     report = {"asset": str(Path(asset_stage_path).resolve()), "manifest": str(capture.path),
               "supersampling": int(supersampling), "floor": FLOOR, "block": BLOCK,
               "mean_relight_error": _finite_mean(s["relight_error"] for s in shots),

@@ -42,9 +42,9 @@ class _Silent(_LineProgress):
         self.done += n
 
 
-def progress(total: int, desc: str):
+def progress(total: int, desc: str, enabled: bool = True):
     """A progress reporter for ``total`` units of work: ``with progress(n, "shots") as bar: bar.update()``."""
-    if QUIET:
+    if QUIET or not enabled:
         return _Silent(total, desc)
     if sys.stderr.isatty():
         from tqdm import tqdm

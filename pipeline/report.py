@@ -45,6 +45,28 @@ def weight_map(texel: np.ndarray, weights: np.ndarray, width: int, height: int) 
     return np.clip(image, 0, 1)
 
 
+def cluster_view(asset_path: Path, camera) -> np.ndarray:
+    """The object seen through ``camera``, each surface point coloured by its cluster (as the
+    asset's index texture says), lit from the camera: ``(h, w, 3) uint8``."""
+    from .manifest import Light
+    from .render.asset import load_asset
+    from .render.renderer import Geometry, render_surface
+
+    asset = load_asset(asset_path)
+    colours = np.vstack([PALETTE, [[40, 40, 40]]]).astype(np.float64) / 255.0
+
+    def flat_cluster_colour(surface, u, v):
+        cluster, _ = asset.lookup(asset.st_at(surface.face, surface.bary))
+        index = np.where((cluster >= 0) & (cluster < asset.cluster_count), cluster % len(PALETTE), len(PALETTE))
+        return colours[index] / np.pi  # Lambertian: radiance = colour under unit irradiance
+
+    towards_camera = -camera.world_to_camera[2, :3]
+    light = Light("directional", np.ones(3), direction=towards_camera)
+    image = render_surface(Geometry.from_asset(asset), camera, light, flat_cluster_colour, supersampling=2,
+                           shadows=False).image
+    return np.round(np.clip(image, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)
+
+
 def error_plot_svg(history: list, width: int = 420, height: int = 240) -> str:
     """An inline SVG line plot of total RMS against the number of clusters."""
     if len(history) < 1:
@@ -117,6 +139,7 @@ def write_report(object_folder: str | Path, evaluation_dir: str | Path | None = 
                  '<img src="report/clusters.png" class="map"> <img src="report/weights.png" class="map">',
                  "<p>Left: cluster per texel. Right: the first three basis weights of each texel as RGB.</p>"]
     if evaluation_dir is not None:
+        sections += _cluster_view_section(Path(evaluation_dir), folder, pictures)
         sections += _evaluation_section(Path(evaluation_dir), folder.path, pictures)
     page = ("<!doctype html><meta charset=utf-8><title>" + html.escape(folder.name) + " — svbrdf report</title>"
             "<style>body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse}"
@@ -127,6 +150,21 @@ def write_report(object_folder: str | Path, evaluation_dir: str | Path | None = 
     temporary.write_text(page)
     os.replace(temporary, target)
     return target
+
+
+def _cluster_view_section(evaluation_dir: Path, folder: ObjectFolder, pictures: Path) -> list[str]:
+    """Clusters on the object, seen from the first evaluated shot's camera."""
+    from .manifest import load_manifest
+
+    results_path = evaluation_dir / "evaluate.json"
+    if not results_path.is_file():
+        return []
+    manifest = json.loads(results_path.read_text()).get("manifest")
+    if not manifest or not Path(manifest).is_file():
+        return []
+    camera = load_manifest(manifest, check_images=False).shots[0].camera
+    write_image(pictures / "clusters_view.png", cluster_view(folder.interface, camera), "uint8")
+    return ["<h2>Clusters on the object</h2>", '<img src="report/clusters_view.png" class="map">']
 
 
 def _evaluation_section(evaluation_dir: Path, root: Path, pictures: Path) -> list[str]:

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +55,13 @@ log = logging.getLogger("svbrdf")
 REASONS = ("backfacing", "outside_image", "not_visible", "silhouette", "shadowed", "nonfinite", "saturated")
 #: Lookup status codes of :func:`bilinear_lookup`.
 OK, OUTSIDE, NONFINITE, SATURATED = 0, 1, 2, 3
+#: Lumitexels x shots below which :class:`Config` ``workers`` is ignored (sampled in-process):
+#: a worker process costs ~1 s to start (imports, Embree scene), ~2 M tests take about as long.
+PARALLEL_MIN_WORK = 20_000_000
+#: Rows per block of the per-lumitexel numpy expressions (interpolation, shading frames). They
+#: are row-wise, so blocks give the same bits as whole arrays, while ~64k-row temporaries stay in
+#: cache instead of streaming a dozen 190 MB temporaries through memory (3x faster at 8 M rows).
+BLOCK = 65536
 
 
 @dataclass(frozen=True)
@@ -98,6 +107,12 @@ class Config:
 
     chunk: int = 1_000_000
     """Lumitexels per batch of ray queries (bounds memory; Embree wants large batches)."""
+
+    workers: int = min(os.cpu_count() or 1, 8)
+    """Processes sampling shots in parallel (one Embree scene each: embreex casts on one core
+    and holds the GIL, so threads do not help). 1 samples in-process; so does any job smaller
+    than :data:`PARALLEL_MIN_WORK` lumitexel-shot tests, where starting processes costs more than
+    it saves. The table is identical for any worker count."""
 
 
 # --------------------------------------------------------------------------- image lookups
@@ -191,7 +206,10 @@ class Surface:
 
     def __post_init__(self):
         if self.frame is None:
-            self.frame = conventions.shading_frames(np.asarray(self.normal, dtype=np.float64)).astype(np.float32)
+            self.frame = np.empty((len(self.normal), 3, 3), dtype=np.float32)
+            for start in range(0, len(self.normal), BLOCK):  # elementwise: blocks give the same bits
+                block = np.asarray(self.normal[start:start + BLOCK], dtype=np.float64)
+                self.frame[start:start + BLOCK] = conventions.shading_frames(block)
 
     def __len__(self) -> int:
         return len(self.position)
@@ -413,6 +431,21 @@ def _save(folder: Path, name: str, array: np.ndarray) -> Path:
     return path
 
 
+@njit(cache=True)
+def _scatter_rows(lumitexel, values, offsets, filled, out):
+    """``out[offsets[i] + filled[i]] = values[j]`` for ``i = lumitexel[j]``, then ``filled[i] += 1``.
+
+    One sequential pass (the rows rise with ``lumitexel``); numpy's fancy-index assignment of the
+    same rows costs ~10x more on the ~50 M samples of a 2k capture.
+    """
+    for j in range(lumitexel.shape[0]):
+        i = lumitexel[j]
+        row = offsets[i] + filled[i]
+        for c in range(values.shape[1]):
+            out[row, c] = values[j, c]
+        filled[i] += 1
+
+
 def assemble_samples(folder: Path, spill: Path, count: int, shot_files: list, shot_ids: list) -> tuple[dict, np.ndarray]:
     """Merge per-shot sample files into the sorted table, one output array at a time.
 
@@ -437,11 +470,16 @@ def assemble_samples(folder: Path, spill: Path, count: int, shot_files: list, sh
         path = folder / f"{name}.npy"
         out = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
         filled = np.zeros(count, dtype=np.int64)
+        columns = shape[1] if len(shape) > 1 else 1
+        target = np.asarray(out).reshape(total, columns)  # plain view of the map, (S, c), for numba
         for files, shot_id in zip(shot_files, shot_ids):
             lumitexel = np.load(files["lumitexel"])
-            rows = offsets[lumitexel] + filled[lumitexel]
-            out[rows] = shot_id if name == "shot" else np.load(files[name])
-            filled[lumitexel] += 1
+            if name == "shot":
+                values = np.full((len(lumitexel), 1), shot_id, dtype=dtype)
+            else:
+                values = np.load(files[name]).astype(dtype, copy=False)
+            _scatter_rows(lumitexel, values.reshape(len(lumitexel), columns), offsets, filled, target)
+        del target
         out.flush()
         del out
         paths[name] = path
@@ -463,6 +501,139 @@ def figures_of(counts: np.ndarray, rejected: dict, min_samples: int) -> dict:
     return figures
 
 
+# --------------------------------------------------------------------------- sampling every shot
+def surface_points(mesh, face: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lumitexels' points and unit interpolated normals, in blocks of :data:`BLOCK` rows.
+
+    Parameters
+    ----------
+    mesh : ``vertices (nv, 3)``, ``normals (nv, 3)``, ``faces (nf, 3)``.
+    face : (L,) int; bary : (L, 2) float, Embree barycentrics.
+
+    Returns
+    -------
+    position, normal : (L, 3) float64.
+    """
+    position = np.empty((len(face), 3))
+    normal = np.empty((len(face), 3))
+    for start in range(0, len(face), BLOCK):
+        rows = slice(start, start + BLOCK)
+        position[rows] = interpolate(mesh.vertices, mesh.faces, face[rows], bary[rows])
+        block = interpolate(mesh.normals, mesh.faces, face[rows], bary[rows])
+        normal[rows] = block / np.linalg.norm(block, axis=1, keepdims=True)
+    return position, normal
+
+
+@dataclass
+class ShotJob:
+    """What sampling a shot needs besides the shot itself (the same for every shot).
+
+    Attributes
+    ----------
+    surface : the lumitexels' points (memory-mapped in worker processes).
+    vertices : (nv, 3) float64; faces : (nf, 3) int, the mesh (for the depth buffers).
+    caster : ray caster of the mesh (one per process: Embree scenes do not cross processes).
+    settings : :func:`pipeline.usdio.capture_settings` (``color_space``, ``saturation``).
+    config : the stage's :class:`Config`.
+    spill : folder the per-shot sample files go to.
+    """
+
+    surface: Surface
+    vertices: np.ndarray
+    faces: np.ndarray
+    caster: RayCaster
+    settings: dict
+    config: Config
+    spill: Path
+
+
+def sample_and_spill(job: ShotJob, shot) -> tuple[dict, dict]:
+    """Samples of one shot (decode, depth buffer, :func:`sample_shot`) written to ``job.spill``.
+
+    Returns
+    -------
+    rejected : dict reason -> int.
+    files : dict ``lumitexel``, ``u``, ``v``, ``r`` -> Path of the shot's ``.npy`` (rows ascending
+        by lumitexel), so a worker hands back a few paths instead of ~100 MB of samples.
+    """
+    config = job.config
+    image, clipped = read_linear(shot.image, job.settings["color_space"], job.settings["saturation"])
+    zbuf = depth_buffer(job.vertices, job.faces, shot.camera) if config.edge_tolerance > 0 else None
+    samples = sample_shot(job.surface, shot, image, clipped, job.caster, config.grazing_cos, config.footprint,
+                          config.chunk, zbuf, config.edge_tolerance, config.depth_visibility)
+    del image, clipped, zbuf
+    files = {name: _save(job.spill, f"{shot.name}_{name}", getattr(samples, name))
+             for name in ("lumitexel", "u", "v", "r")}
+    return samples.rejected, files
+
+
+#: The worker process's job, set once by :func:`_worker_init` (tasks then only carry a shot).
+_WORKER_JOB: ShotJob | None = None
+
+
+def _worker_init(inputs: dict, vertices: np.ndarray, faces: np.ndarray, settings: dict, config: Config,
+                 spill: Path, threads: int) -> None:
+    """Worker set-up: memory-map the shared surface arrays, build this process's Embree scene."""
+    global _WORKER_JOB
+    import numba
+
+    # The workers already fill the cores; numba's own threads on top would only contend.
+    numba.set_num_threads(max(1, threads))
+    arrays = {name: np.asarray(np.load(path, mmap_mode="r")) for name, path in inputs.items()}
+    # Sampling reads position, geometric and frame; the frame's n row stands in for the normal.
+    surface = Surface(arrays["position"], arrays["frame"][:, 2], arrays["geometric"], arrays["frame"])
+    _WORKER_JOB = ShotJob(surface, vertices, faces, RayCaster(vertices, faces), settings, config, spill)
+
+
+def _worker_sample(shot) -> tuple[dict, dict]:
+    return sample_and_spill(_WORKER_JOB, shot)
+
+
+def worker_count(config: Config, lumitexels: int, shots: int) -> int:
+    """Processes to sample with: ``config.workers`` capped by the shots, 1 for small jobs."""
+    if lumitexels * shots < PARALLEL_MIN_WORK:
+        return 1
+    return max(1, min(int(config.workers), shots))
+
+
+def sample_all_shots(job: ShotJob, shots: list, workers: int = 1) -> list[tuple[dict, dict]]:
+    """:func:`sample_and_spill` of every shot, in shot order whatever the worker count.
+
+    With ``workers > 1`` a ``spawn`` pool samples shots in parallel. The surface arrays are
+    written once to ``job.spill`` and memory-mapped by every worker (shared page cache, no
+    per-task copies); a task carries one shot and returns its rejection counts and file paths.
+    ``spawn``, not ``fork``: a parent that has run a numba ``prange`` has started GNU OpenMP
+    threads, and a forked child using OpenMP then aborts.
+
+    Returns
+    -------
+    list, per shot in the order given: (rejected, files) of :func:`sample_and_spill`.
+    """
+    if workers <= 1:
+        results = []
+        with progress(len(shots), "lumitexels: shots") as bar:
+            for shot in shots:
+                results.append(sample_and_spill(job, shot))
+                bar.update()
+        return results
+    surface = job.surface
+    inputs = {name: _save(job.spill, f"_input_{name}", array) for name, array in
+              (("position", surface.position), ("geometric", surface.geometric), ("frame", surface.frame))}
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    context = multiprocessing.get_context("spawn")
+    results = []
+    with progress(len(shots), "lumitexels: shots") as bar, context.Pool(
+            workers, _worker_init, (inputs, job.vertices, job.faces, job.settings, job.config, job.spill,
+                                    threads)) as pool:
+        # imap keeps the shot order (the table's sort relies on it); chunksize 1 balances load.
+        for result in pool.imap(_worker_sample, shots, chunksize=1):
+            results.append(result)
+            bar.update()
+    for path in inputs.values():
+        path.unlink()
+    return results
+
+
 # --------------------------------------------------------------------------- the stage
 def run(ctx, config: Config) -> dict:
     if config.footprint not in (2, 3):
@@ -478,9 +649,7 @@ def run(ctx, config: Config) -> dict:
     author_st(stage, ctx.name, atlas)
     log.info("lumitexels: %dx%d atlas (%s), %d lumitexels", atlas.width, atlas.height, atlas.source, len(texels.face))
 
-    position = interpolate(mesh.vertices, mesh.faces, texels.face, texels.bary)
-    normal = interpolate(mesh.normals, mesh.faces, texels.face, texels.bary)
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    position, normal = surface_points(mesh, texels.face, texels.bary)
     surface = Surface(position, normal, face_normals(mesh.vertices, mesh.faces)[texels.face])
 
     folder = ctx.output_dir()
@@ -494,19 +663,15 @@ def run(ctx, config: Config) -> dict:
     spill = folder / ".samples"
     spill.mkdir()
     rejected = dict.fromkeys(REASONS, 0)
+    job = ShotJob(surface, mesh.vertices, mesh.faces, caster, settings, config, spill)
+    workers = worker_count(config, len(surface), len(shots))
+    log.info("lumitexels: sampling %d shots with %d process(es)", len(shots), workers)
     shot_files = []
-    with progress(len(shots), "lumitexels: shots") as bar:
-        for shot in shots:
-            image, clipped = read_linear(shot.image, settings["color_space"], settings["saturation"])
-            zbuf = depth_buffer(mesh.vertices, mesh.faces, shot.camera) if config.edge_tolerance > 0 else None
-            samples = sample_shot(surface, shot, image, clipped, caster, config.grazing_cos, config.footprint,
-                                  config.chunk, zbuf, config.edge_tolerance, config.depth_visibility)
-            del image, clipped, zbuf
-            for reason, n in samples.rejected.items():
-                rejected[reason] += n
-            shot_files.append({name: _save(spill, f"{shot.name}_{name}", getattr(samples, name))
-                               for name in ("lumitexel", "u", "v", "r")})
-            bar.update()
+    for shot_rejected, shot_paths in sample_all_shots(job, shots, workers):
+        for reason, n in shot_rejected.items():
+            rejected[reason] += n
+        shot_files.append(shot_paths)
+    del job
     sample_paths, counts = assemble_samples(folder, spill, len(texels.face), shot_files, [s.index for s in shots])
     files.update(sample_paths)
 

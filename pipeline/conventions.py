@@ -38,6 +38,27 @@ def intrinsic_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def look_at(centre: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """COLMAP ``world_to_camera (4, 4)`` of a camera at ``centre`` looking at ``target``.
+
+    Camera rows are (right, down, forward) in world coordinates (+x right, +y down, +z forward);
+    ``up`` is the world direction shown at the top of the image.
+    """
+    centre, target = np.asarray(centre, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    forward = (target - centre) / np.linalg.norm(target - centre)
+    up = np.asarray(up, dtype=np.float64)
+    if abs(forward @ up) > 0.999 * np.linalg.norm(up):  # looking along up: any other up will do
+        up = np.array([0.0, 1.0, 0.0]) if abs(forward[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    rotation = np.stack([right, down, forward])
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation
+    matrix[:3, 3] = -rotation @ centre
+    return matrix
+
+
 def camera_centre(world_to_camera: np.ndarray) -> np.ndarray:
     """Camera centre in world coordinates ``(3,)`` from a ``(4, 4)`` world_to_camera."""
     rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]

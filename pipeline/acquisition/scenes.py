@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import conventions, imageio
+from ..conventions import look_at  # noqa: F401  (the one camera placement of the project)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -81,21 +82,6 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> Pat
 
 
 # --------------------------------------------------------------------------- cameras
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """COLMAP ``world_to_camera (4, 4)`` of a camera at ``eye`` looking at ``target`` (+y down)."""
-    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
-    forward = target - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:
-        right = np.cross(forward, [1.0, 0.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rotation = np.stack([right, down, forward])
-    matrix = np.eye(4)
-    matrix[:3, :3] = rotation
-    matrix[:3, 3] = -rotation @ eye
-    return matrix
 
 
 def ring_cameras(count: int, distance: float, target=(0.0, 0.0, 0.0), elevation_deg: float = 20.0,

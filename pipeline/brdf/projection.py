@@ -540,3 +540,125 @@ def refine_basis(basis_k, offsets, u, v, r, members, iterations: int = 30,
     with ft.threads_for(ft.sample_count(offsets, members) * m):
         p, val, _ = ft.minimize_brdfs(objective, basis_k, maxeval=iterations, hessian=h)
     return p, val
+
+
+# --------------------------------------------------------------------------- wide pooling
+def _box_pool(values, cluster, texel, n_clusters, radius, passes=2):
+    """Sum of ``values (L, q)`` over the same-cluster lumitexels in a texture-space window.
+
+    ``passes`` box filters of half-width ``radius`` (separable, O(1) per texel whatever the
+    radius; two passes give a triangular kernel of half-width ``2 radius``), done per cluster
+    on the cluster's own texels only, so materials never mix. Returns (L, q) float64.
+    """
+    from scipy.ndimage import uniform_filter1d
+
+    texel = np.asarray(texel, dtype=np.int64)
+    out = np.zeros(values.shape, dtype=np.float64)
+    size = 2 * int(radius) + 1
+    for k in range(n_clusters):
+        idx = np.flatnonzero(cluster == k)
+        if len(idx) == 0:
+            continue
+        col, row = texel[idx, 0], texel[idx, 1]
+        c0, r0 = col.min() - size * passes, row.min() - size * passes
+        w = int(col.max() - c0) + size * passes + 1
+        h = int(row.max() - r0) + size * passes + 1
+        cc, rr = col - c0, row - r0
+        for q in range(values.shape[1]):
+            img = np.zeros((h, w))
+            img[rr, cc] = values[idx, q]
+            for _ in range(passes):
+                img = uniform_filter1d(img, size, axis=0, mode="constant")
+                img = uniform_filter1d(img, size, axis=1, mode="constant")
+            out[idx, q] = img[rr, cc] * size ** (2 * passes)
+    return out
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, out):
+    """NNLS per lumitexel with a ridge pulling its weights towards ``prior (L, B)``."""
+    n_sel, bmax = atb_all.shape
+    nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
+    for blk in prange(nb):
+        ata = np.zeros((bmax, bmax))
+        atb = np.zeros(bmax)
+        x, z, w, b = np.zeros(bmax), np.zeros(bmax), np.zeros(bmax), np.zeros(bmax)
+        a = np.zeros((bmax, bmax))
+        passive = np.zeros(bmax, np.bool_)
+        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
+            m = nbasis[cluster[li]]
+            reg = 0.0
+            for j in range(m):
+                atb[j] = atb_all[li, j]
+                reg += ata_all[li, j, j]
+                for i in range(m):
+                    ata[j, i] = ata_all[li, j, i]
+            for j in range(bmax):
+                out[li, j] = 0.0
+            if reg <= 0.0:
+                for j in range(m):
+                    out[li, j] = prior[li, j]
+                continue
+            reg *= ridge / m
+            for j in range(m):
+                ata[j, j] += reg
+                atb[j] += reg * prior[li, j]
+            nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+            for j in range(m):
+                out[li, j] = x[j]
+
+
+def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_radius: int = 8,
+                       fine_radius: int = 2, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT,
+                       ridge: float = None, fine_ridge: float = 0.1):
+    """Eq. 7 in two scales: weights from wide same-cluster pooling, then refined per texel.
+
+    coarse: each lumitexel's normal equations summed over the same-cluster lumitexels of a
+    texture-space window (:func:`_box_pool`, half-width ~``2 coarse_radius``) and solved with
+    the ridge towards the cluster BRDF; fine: its normal equations pooled over
+    ``fine_radius`` and solved with a ridge (``fine_ridge``) towards the coarse weights. A
+    highlight is seen by few lumitexels (a handful of shots x a narrow lobe), so the lobe
+    weights of most lumitexels can only come from the wider neighbourhood; where their own
+    samples say more, the fine step follows them.
+
+    Returns
+    -------
+    weights : (L, B) float32; sse : (L, 2) float64 as in :func:`project`.
+    """
+    ridge = DEFAULT_RIDGE if ridge is None else ridge
+    sel = ft._sel(offsets, None)
+    u, v, r = ft._arrays(u, v, r)
+    n_sel, bmax = len(sel), basis.shape[1]
+    basis = np.ascontiguousarray(basis, dtype=np.float64)
+    nbasis = np.ascontiguousarray(nbasis, np.int64)
+    cluster = np.ascontiguousarray(cluster, np.int32)
+    ata = np.zeros((n_sel, bmax, bmax))
+    atb = np.zeros((n_sel, bmax))
+    sse = np.zeros((n_sel, 2))
+    n_c = basis.shape[0]
+    with ft.threads_for(ft.sample_count(offsets, sel) * bmax):
+        _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
+                                 ft.error_matrix(intensity_weight), ata, atb)
+        prior = np.zeros((n_sel, bmax))
+        prior[:, 0] = 1.0
+        stack = np.concatenate([ata.reshape(n_sel, -1), atb], axis=1)
+        if coarse_radius > 0:
+            pooled = _box_pool(stack, cluster, texel, n_c, coarse_radius)
+            coarse = np.zeros((n_sel, bmax))
+            _prior_solve_kernel(np.ascontiguousarray(pooled[:, :bmax * bmax].reshape(n_sel, bmax, bmax)),
+                                np.ascontiguousarray(pooled[:, bmax * bmax:]), cluster, nbasis, prior,
+                                float(ridge), coarse)
+            prior = coarse
+            fr = fine_ridge
+        else:
+            fr = ridge
+        if fine_radius > 0:
+            pooled = _box_pool(stack, cluster, texel, n_c, fine_radius, passes=1)
+            ata_f = np.ascontiguousarray(pooled[:, :bmax * bmax].reshape(n_sel, bmax, bmax))
+            atb_f = np.ascontiguousarray(pooled[:, bmax * bmax:])
+        else:
+            ata_f, atb_f = ata, atb
+        weights = np.zeros((n_sel, bmax))
+        _prior_solve_kernel(ata_f, atb_f, cluster, nbasis, np.ascontiguousarray(prior), float(fr), weights)
+        _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse)
+    return weights.astype(np.float32), sse

@@ -47,18 +47,45 @@ def _parse_light(text: str, intensity: str | None):
     return Light("directional", power, direction=numbers / np.linalg.norm(numbers))
 
 
-def _camera_and_light(args):
-    """From ``--manifest M --shot N`` (that shot's camera and light), then ``--light`` overrides."""
-    from .manifest import load_manifest, parse_manifest
+def _camera_file(path: Path):
+    """A JSON file holding one manifest-v1 ``camera`` object -> Camera (validated like a manifest)."""
+    from .manifest import ManifestError, _Checker, _parse_camera
 
-    if args.manifest is None:
-        raise ValueError("render: give --manifest FILE --shot N (a camera of a manifest v1)")
-    capture = load_manifest(args.manifest, check_images=False)
-    if not 0 <= args.shot < len(capture.shots):
-        raise ValueError(f"{capture.path}: --shot {args.shot} out of range (0..{len(capture.shots) - 1})")
-    shot = capture.shots[args.shot]
-    light = _parse_light(args.light, args.intensity) if args.light else shot.light
-    return shot.camera, light
+    check = _Checker(Path(path))
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: cannot read camera JSON: {error}") from None
+    camera = _parse_camera(check, data.get("camera", data) if isinstance(data, dict) else data, "camera.")
+    if check.problems:
+        raise ManifestError(check.problems)
+    return camera
+
+
+def _camera_and_light(args):
+    """The camera from ``--camera FILE`` or ``--manifest M --shot N``; the light from ``--light``
+    or, with ``--manifest``, that shot's."""
+    from .manifest import load_manifest
+
+    shot = None
+    if args.manifest is not None:
+        capture = load_manifest(args.manifest, check_images=False)
+        if not 0 <= args.shot < len(capture.shots):
+            raise ValueError(f"{capture.path}: --shot {args.shot} out of range (0..{len(capture.shots) - 1})")
+        shot = capture.shots[args.shot]
+    if args.camera is not None:
+        camera = _camera_file(args.camera)
+    elif shot is not None:
+        camera = shot.camera
+    else:
+        raise ValueError("render: give --camera CAMERA.json or --manifest FILE --shot N")
+    if args.light:
+        light = _parse_light(args.light, args.intensity)
+    elif shot is not None:
+        light = shot.light
+    else:
+        raise ValueError("render: give --light point:x,y,z or directional:x,y,z (or --manifest with a shot)")
+    return camera, light
 
 
 def _render(args) -> int:
@@ -152,6 +179,7 @@ def add_commands(commands, common) -> None:
 
     sub = commands.add_parser("render", help="render an asset under a camera and light (linear EXR)")
     sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
+    sub.add_argument("--camera", type=Path, help="JSON file with a manifest-v1 camera object (width, height, fx, fy, cx, cy, world_to_camera)")
     sub.add_argument("--manifest", type=Path, help="a manifest v1 whose shot gives the camera (and light)")
     sub.add_argument("--shot", type=int, default=0, help="shot index in --manifest (default 0)")
     sub.add_argument("--light", help="override the light: point:x,y,z or directional:x,y,z (towards the light)")

@@ -76,6 +76,14 @@ class MaterialFitConfig:
     """Ridge of the projection (eq. 7) towards the cluster's own BRDF, relative to each
     lumitexel's normal matrix: keeps weights bounded where a few samples cannot pin them
     (0 = plain NNLS, the seed's)."""
+    projection_coarse_radius: int = 0
+    """Two-scale projection (:func:`projection.project_multiscale`): weights first from the
+    same-cluster lumitexels of a wide texture-space window (two box filters of this half-width),
+    then each texel's (pooled over ``projection_radius``) with a ridge of
+    ``projection_coarse_ridge`` towards them. Highlights are seen by few texels; the wide
+    window carries their lobe weights to the texels around. 0 = single scale."""
+    projection_coarse_ridge: float = 0.3
+    """Ridge of the fine step towards the coarse weights (relative, as ``projection_ridge``)."""
     refit_evals: int = 40
     """Objective evaluations of warm-started refits during clustering."""
     final_evals: int = 150
@@ -281,6 +289,11 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     pool = pj.texel_neighbours(texel, cfg.projection_radius) if cfg.projection_radius > 0 else None
 
     def project_all(current_basis):
+        if cfg.projection_coarse_radius > 0:
+            return pj.project_multiscale(current_basis, nbasis, cluster, offsets, u, v, r, texel,
+                                         cfg.projection_coarse_radius, cfg.projection_radius,
+                                         cfg.intensity_weight, cfg.projection_ridge,
+                                         cfg.projection_coarse_ridge)
         if pool is None:
             return pj.project(current_basis, nbasis, cluster, offsets, u, v, r, None, cfg.intensity_weight,
                               return_sse=True, ridge=cfg.projection_ridge)

@@ -610,7 +610,7 @@ def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, out):
 
 def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_radius: int = 8,
                        fine_radius: int = 2, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT,
-                       ridge: float = None, fine_ridge: float = 0.1):
+                       ridge: float = None, fine_ridge: float = 0.1, prior_weights=None):
     """Eq. 7 in two scales: weights from wide same-cluster pooling, then refined per texel.
 
     coarse: each lumitexel's normal equations summed over the same-cluster lumitexels of a
@@ -620,6 +620,9 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
     highlight is seen by few lumitexels (a handful of shots x a narrow lobe), so the lobe
     weights of most lumitexels can only come from the wider neighbourhood; where their own
     samples say more, the fine step follows them.
+
+    prior_weights : (C, B) weights that reproduce each cluster's BRDF in its basis (the
+        ridge's target); None = (1, 0, ..., 0), the basis starting with the cluster BRDF.
 
     Returns
     -------
@@ -639,23 +642,31 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
     with ft.threads_for(ft.sample_count(offsets, sel) * bmax):
         _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
                                  ft.error_matrix(intensity_weight), ata, atb)
-        prior = np.zeros((n_sel, bmax))
-        prior[:, 0] = 1.0
-        stack = np.concatenate([ata.reshape(n_sel, -1), atb], axis=1)
+        if prior_weights is None:
+            prior = np.zeros((n_sel, bmax))
+            prior[:, 0] = 1.0
+        else:
+            prior = np.ascontiguousarray(np.asarray(prior_weights, np.float64)[cluster])
+        iu, ju = np.triu_indices(bmax)  # the normal matrices are symmetric: pool the upper half
+        stack = np.concatenate([ata[:, iu, ju], atb], axis=1)
+
+        def unstack(pooled):
+            a = np.zeros((n_sel, bmax, bmax))
+            a[:, iu, ju] = pooled[:, :len(iu)]
+            a[:, ju, iu] = pooled[:, :len(iu)]
+            return a, np.ascontiguousarray(pooled[:, len(iu):])
+
         if coarse_radius > 0:
-            pooled = _box_pool(stack, cluster, texel, n_c, coarse_radius)
+            ata_c, atb_c = unstack(_box_pool(stack, cluster, texel, n_c, coarse_radius))
             coarse = np.zeros((n_sel, bmax))
-            _prior_solve_kernel(np.ascontiguousarray(pooled[:, :bmax * bmax].reshape(n_sel, bmax, bmax)),
-                                np.ascontiguousarray(pooled[:, bmax * bmax:]), cluster, nbasis, prior,
-                                float(ridge), coarse)
+            _prior_solve_kernel(ata_c, atb_c, cluster, nbasis, prior, float(ridge), coarse)
+            del ata_c, atb_c
             prior = coarse
             fr = fine_ridge
         else:
             fr = ridge
         if fine_radius > 0:
-            pooled = _box_pool(stack, cluster, texel, n_c, fine_radius, passes=1)
-            ata_f = np.ascontiguousarray(pooled[:, :bmax * bmax].reshape(n_sel, bmax, bmax))
-            atb_f = np.ascontiguousarray(pooled[:, bmax * bmax:])
+            ata_f, atb_f = unstack(_box_pool(stack, cluster, texel, n_c, fine_radius, passes=1))
         else:
             ata_f, atb_f = ata, atb
         weights = np.zeros((n_sel, bmax))

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from scipy.optimize import nnls
 
 from pipeline.brdf import fitting as ft
@@ -110,3 +111,27 @@ def test_pooled_projection_uses_neighbours_and_fills_unmeasured():
     assert empty.any() and np.all(w[empty].sum(axis=1) > 0.5)  # neighbours' weights, not zero
     plain, sse_plain = pj.project(basis, np.array([2]), cluster, d.offsets, d.u, d.v, d.r, return_sse=True)
     assert sse[:, 0].sum() >= sse_plain[:, 0].sum() * 0.999  # pooling trades training error for stability
+
+
+def test_box_pool_sums_same_cluster_window():
+    texel = np.array([[x, y] for y in range(6) for x in range(6)])
+    cluster = (texel[:, 0] >= 3).astype(np.int32)  # left / right halves
+    values = np.ones((36, 1))
+    pooled = pj._box_pool(values, cluster, texel, 2, 1, passes=1)
+    # texel (1, 1): its full 3x3 window is in cluster 0; texel (2, 1): the column x = 3 is not
+    assert pooled[1 * 6 + 1, 0] == pytest.approx(9.0)
+    assert pooled[1 * 6 + 2, 0] == pytest.approx(6.0)
+
+
+def test_multiscale_projection_keeps_the_cluster_brdf_and_fills_unmeasured():
+    d = sy.make_lumitexels(1, width=12, height=12, samples=(5, 8), empty_fraction=0.2, seed=4)
+    own = d.material_params[0]
+    basis = np.stack([own, own * [[1.2, 1, 1, 1]]])[None]
+    cluster = np.zeros(144, np.int32)
+    w, sse = pj.project_multiscale(basis, np.array([2]), cluster, d.offsets, d.u, d.v, d.r, d.texel,
+                                   coarse_radius=2, fine_radius=1)
+    assert w.shape == (144, 2) and np.all(w >= 0)
+    empty = np.diff(d.offsets) == 0
+    assert empty.any() and np.all(w[empty].sum(axis=1) > 0.5)
+    pred = w[:, 0] + 1.2 * w[:, 1]  # rho_d scale relative to the cluster BRDF
+    assert np.median(np.abs(pred[~empty] - 1.0)) < 0.1

@@ -75,3 +75,48 @@ def test_untextured_images_are_refused(tmp_path):
 def test_opt_in(tmp_path):
     folder, _ = make_capture(tmp_path, textured=False)
     assert runner.run_stage(folder, "poses")["status"] == "not applicable"
+
+
+@pytest.mark.e2e
+def test_relighting_after_refinement_close_to_true_poses(tmp_path):
+    """Issue 6: the whole pipeline after pose refinement relights within 1.2x of true poses."""
+    from pipeline import evaluate
+    from pipeline.brdf.materials import MaterialFitConfig
+
+    vertices, faces, truth, _ = true_scene()
+    caster, normals = RayCaster(vertices, faces), vertex_normals(vertices, faces)
+    # held-out: two new views under new lights, rendered with the true poses
+    heldout_dir = tmp_path / "heldout"
+    (heldout_dir / "images").mkdir(parents=True)
+    scenes.write_mesh(heldout_dir / "mesh.ply", vertices, faces)
+    shots = []
+    for k, w2c in enumerate(scenes.ring_cameras(2, 0.22, elevation_deg=40, spread_deg=60, start_deg=-30)):
+        light = Light("point", LIGHT.intensity, position=np.array([0.2 - 0.4 * k, -0.25, 0.25]))
+        image = scenes.render_textured(caster, vertices, faces, normals,
+                                       scenes.camera_from_dict(scenes.camera_dict(w2c, SIZE, SIZE, FOCAL)), light)
+        imageio.write_image(heldout_dir / f"images/heldout_{k}.exr", image, "float")
+        shots.append({"camera": scenes.camera_dict(w2c, SIZE, SIZE, FOCAL), "image": f"images/heldout_{k}.exr",
+                      "light": {"position": light.position.tolist(), "intensity": light.intensity.tolist()}})
+    heldout = scenes.write_manifest(heldout_dir, "posetest", "mesh.ply", shots, light_intensity=LIGHT.intensity,
+                                    filename="heldout.json")
+    fit = {"fit": MaterialFitConfig(materials=1)}
+
+    def relight(folder):
+        runner.run_pipeline(folder, fit)
+        return evaluate.evaluate_asset(folder.interface, heldout, folder.path.parent / "eval",
+                                       progress=False)["mean_relight_error"]
+
+    refined_folder, _ = make_capture(tmp_path / "refined", refine_poses=True)
+    refined = relight(refined_folder)
+    true_folder, _ = make_capture(tmp_path / "true")
+    # the same capture with the true poses: override the perturbed cameras in the manifest
+    manifest = true_folder.path.parent.parent / "capture.json"
+    data = __import__("json").loads(manifest.read_text())
+    for shot, w2c in zip(data["shots"], truth):
+        shot["camera"]["world_to_camera"] = w2c.tolist()
+    manifest.write_text(__import__("json").dumps(data))
+    true_folder = scenes.ingest(manifest, tmp_path / "true" / "out")
+    with_true_poses = relight(true_folder)
+    print(f"relighting error: true poses {with_true_poses:.4f}, refined poses {refined:.4f} "
+          f"(ratio {refined / with_true_poses:.3f})")
+    assert refined <= 1.2 * with_true_poses

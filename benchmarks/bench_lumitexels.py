@@ -8,7 +8,11 @@ Target on a 2-core machine: <= 60 s and <= 4 GB.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_lumitexels.py [--scale 4] [--density 1.0] [--depth-visibility] [--cache DIR]
+    .venv/bin/python benchmarks/bench_lumitexels.py [--scale 4] [--density 1.0] [--depth-visibility] [--workers N] [--cache DIR]
+
+``seconds`` is wall time and ``cpu_seconds`` user + system time of the stage and its worker
+processes; the 1-minute load average is printed with them (the machine may be shared).
+``peak_memory_gb`` is the peak PSS summed over the process tree (workers included).
 """
 from __future__ import annotations
 
@@ -16,8 +20,10 @@ import argparse
 import json
 import resource
 import shutil
+import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -51,7 +57,58 @@ def make_capture(folder: Path, scale: int) -> Path:
     return manifest
 
 
-def measure(manifest: Path, out: Path, density: float, depth_visibility: bool = False) -> dict:
+class TreeMemory:
+    """Peak proportional set size (PSS) of this process plus its descendants, sampled every 0.1 s.
+
+    ``ru_maxrss`` only sees one process; with sampling workers the stage's memory is the sum over
+    the tree. PSS splits pages shared between processes (the memory-mapped surface arrays, the
+    libraries) so they are not counted once per worker.
+    """
+
+    def __init__(self, interval: float = 0.1):
+        self.peak = 0
+        self._interval = interval
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @staticmethod
+    def _tree(pid: int) -> list[int]:
+        pids, todo = [], [pid]
+        while todo:
+            current = todo.pop()
+            pids.append(current)
+            for task in Path(f"/proc/{current}/task").glob("*/children"):
+                try:
+                    todo.extend(int(child) for child in task.read_text().split())
+                except OSError:
+                    pass
+        return pids
+
+    @staticmethod
+    def _pss(pid: int) -> int:
+        try:
+            for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) * 1024
+        except OSError:
+            pass
+        return 0
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.peak = max(self.peak, sum(self._pss(pid) for pid in self._tree(os.getpid())))
+            self._stop.wait(self._interval)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def measure(manifest: Path, out: Path, density: float, depth_visibility: bool = False, workers: int | None = None) -> dict:
     """Ingest and run the lumitexel stage; figures, time and peak memory of this process."""
     import pipeline  # noqa: F401
     from pipeline.runner import ObjectFolder, run_stage
@@ -62,14 +119,24 @@ def measure(manifest: Path, out: Path, density: float, depth_visibility: bool = 
     folder.path.mkdir(parents=True)
     run_stage(folder, "capture", capture.Config(manifest=manifest), metrics=(1.0, "Z"))
     run_stage(folder, "mesh")
+    options = {"density": density, "depth_visibility": depth_visibility}
+    if workers is not None:
+        options["workers"] = workers
+    cpu = os.times()
     start = time.perf_counter()
-    result = run_stage(folder, "lumitexels", lumitexels.Config(density=density, depth_visibility=depth_visibility), force=True)
+    with TreeMemory() as memory:
+        result = run_stage(folder, "lumitexels", lumitexels.Config(**options), force=True)
     seconds = time.perf_counter() - start
+    cpu_end = os.times()
+    cpu_seconds = sum(cpu_end[:4]) - sum(cpu[:4])  # user + system, this process and its workers
     figures = result["figures"]
-    return {"seconds": round(seconds, 2), "lumitexels": figures["lumitexels"], "samples": figures["samples"],
+    return {"seconds": round(seconds, 2), "cpu_seconds": round(cpu_seconds, 2),
+            "load_average": " ".join(f"{x:.2f}" for x in os.getloadavg()), "lumitexels": figures["lumitexels"], "samples": figures["samples"],
             "lumitexels_per_s": round(figures["lumitexels"] / seconds), "samples_per_s": round(figures["samples"] / seconds),
             "texture": f"{figures['texture_width']}x{figures['texture_height']}",
-            "peak_memory_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
+            "peak_memory_gb": round(memory.peak / 2**30, 2),
+            "peak_rss_main_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
+            "peak_rss_worker_gb": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20, 2),
             "figures": figures}
 
 
@@ -80,11 +147,13 @@ def main(argv=None) -> int:
     parser.add_argument("--cache", type=Path, default=Path("/tmp/svbrdf-bench-lumitexels"))
     parser.add_argument("--depth-visibility", action="store_true",
                         help="lumitexels Config.depth_visibility (visibility rays only where the depth buffer doubts)")
+    parser.add_argument("--workers", type=int, default=None, help="lumitexels Config.workers (default: its default)")
     parser.add_argument("--measure", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     capture_dir = args.cache / f"capture_x{args.scale}"
     if args.measure:
-        print(json.dumps(measure(capture_dir / "capture.json", args.cache / "out", args.density, args.depth_visibility)))
+        print(json.dumps(measure(capture_dir / "capture.json", args.cache / "out", args.density, args.depth_visibility,
+                                 args.workers)))
         return 0
     if not BLOB.is_dir():
         print(f"{BLOB} not found", file=sys.stderr)
@@ -95,7 +164,8 @@ def main(argv=None) -> int:
     # A fresh process, so the peak memory is the stage's, not the capture generation's.
     child = subprocess.run([sys.executable, __file__, "--measure", "--scale", str(args.scale),
                             "--density", str(args.density), "--cache", str(args.cache)]
-                           + (["--depth-visibility"] if args.depth_visibility else []),
+                           + (["--depth-visibility"] if args.depth_visibility else [])
+                           + ([] if args.workers is None else ["--workers", str(args.workers)]),
                            capture_output=True, text=True)
     if child.returncode:
         print(child.stderr, file=sys.stderr)

@@ -15,9 +15,10 @@ from pipeline.cli import main
 
 pytestmark = pytest.mark.e2e
 
-#: Upper bounds asserted here: what the current build meets on this machine (regression guard).
+#: Blob: a regression guard (the product target 0.06 is not met yet: see README).
 BLOB_BOUND = 0.30
-BALL_BOUND = 0.20
+#: Ball: the product target, with |M| = 1 given as the seed requires (one material).
+BALL_BOUND = 0.09
 
 
 def _relight(manifest, heldout, out, *options):
@@ -42,7 +43,7 @@ def test_blob_relighting(blob_dir, tmp_path, capsys):
 
 
 def test_ball_relighting(ball_dir, tmp_path, capsys):
-    result = _relight(ball_dir / "capture.json", ball_dir / "heldout.json", tmp_path)
-    _print("DiLiGenT ball", result, capsys)
+    result = _relight(ball_dir / "capture.json", ball_dir / "heldout.json", tmp_path, "--fit-materials", "1")
+    _print("DiLiGenT ball (|M|=1)", result, capsys)
     assert len(result["shots"]) == 16
     assert result["mean_relight_error"] <= BALL_BOUND

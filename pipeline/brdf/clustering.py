@@ -134,7 +134,7 @@ class _State:
         offsets, u, v, r = self.data
         sse = ft.assigned_sse(params[:, None], np.ones((len(assign), 1), np.float32), assign,
                               offsets, u, v, r, self.sel, 1.0)
-        return ft.rms_of(sse.sum(), int(self.counts.sum()))
+        return ft.rms_of(sse.sum(), ft.uncensored_count(offsets, r, self.sel))  # RMS: uncensored
 
 
 def _distribute(e1, e2):

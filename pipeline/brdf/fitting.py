@@ -30,6 +30,14 @@ briefly; the best continues. Covariance after the fit: Gauss-Newton ``(J^T M J)^
 
 All kernels work on the full sample arrays plus ``sel`` (indices of the lumitexels to use), so
 subsets never copy samples.
+
+Censored samples (a saturated pixel: the true value is at least the clip level). ``r`` may
+carry a fourth column, non-zero for a censored sample whose ``r[:, :3]`` is then a lower bound
+(:func:`with_censored` builds it). Such a sample's residual is one-sided, ``min(0, pred - r)``
+per channel: only under-prediction costs, and a channel that over-predicts contributes neither
+error nor gradient / Gauss-Newton terms. With three columns (or no censored rows) every kernel
+gives exactly what it gave before. The plain-RMS kernel (:func:`assigned_sse`) skips censored
+samples: the RMS figures are over uncensored samples (:func:`uncensored_count`).
 """
 from __future__ import annotations
 
@@ -103,6 +111,12 @@ def sample_rows(offsets: np.ndarray, sel: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- numba kernels
 @njit(cache=True, fastmath=False)
+def _censored(r, s):
+    """Sample ``s`` is censored (``r`` has a fourth, flag column and it is non-zero)."""
+    return r.shape[1] > 3 and r[s, 3] != 0.0
+
+
+@njit(cache=True, fastmath=False)
 def _jac_into(params, j, c, dxy, dz, uz, jac):
     """jac[j, c, :] = d(f_c u_z)/d params[j, c, :] (explicit indexing, no views); returns f_c u_z."""
     k = (params.shape[2] - 1) // 3
@@ -167,10 +181,15 @@ def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
                             res[c] += tj * _jac_into(params, j, c, dxy, dz, uz, jac)
                         else:
                             res[c] += tj * lf.brdf_value(params[j], c, dxy, dz) * uz
+                cens = _censored(r, s)
+                if cens:  # one-sided: over-predicting a lower bound costs nothing
+                    for c in range(3):
+                        if res[c] > 0.0:
+                            res[c] = 0.0
                 for c in range(3):
                     w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
                     e += res[c] * w
-                    if want_grad:
+                    if want_grad and not (cens and res[c] == 0.0):
                         for j in range(m):
                             tw = 2.0 * t[li, j] * w
                             if tw == 0.0:
@@ -202,6 +221,8 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
                 d0 = lf.brdf_value(params[k], 0, dxy, dz) * u[s, 2] - r[s, 0]
                 d1 = lf.brdf_value(params[k], 1, dxy, dz) * u[s, 2] - r[s, 1]
                 d2 = lf.brdf_value(params[k], 2, dxy, dz) * u[s, 2] - r[s, 2]
+                if _censored(r, s):
+                    d0, d1, d2 = min(d0, 0.0), min(d1, 0.0), min(d2, 0.0)
                 e += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
                       + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
                       + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
@@ -231,6 +252,12 @@ def _gn_kernel(params, sel, offsets, u, v, r, mat):
                 dz = float(u[s, 2]) * v[s, 2]
                 for c in range(3):
                     res[c] = lf.radiance_jacobian_row(params, c, dxy, dz, u[s, 2], jac[c]) - r[s, c]
+                if _censored(r, s):
+                    for c in range(3):
+                        if res[c] >= 0.0:  # inactive one-sided residual: no error, no Jacobian
+                            res[c] = 0.0
+                            for i in range(p):
+                                jac[c, i] = 0.0
                 for c in range(3):
                     w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
                     acc_e[b] += res[c] * w
@@ -255,6 +282,38 @@ def _arrays(u, v, r):
     if u.dtype not in (np.float32, np.float64):
         u = u.astype(np.float32)
     return u, np.ascontiguousarray(v, dtype=u.dtype), np.ascontiguousarray(r, dtype=u.dtype)
+
+
+def with_censored(r, censored):
+    """``r`` (S, 3) with the censoring flag as a fourth column (see the module docstring).
+
+    Returns ``r`` itself when ``censored`` is None or flags nothing, so uncensored data take
+    exactly the old paths.
+    """
+    if censored is None:
+        return r
+    censored = np.asarray(censored).astype(bool).ravel()
+    if len(censored) != len(r):
+        raise ValueError(f"censored has {len(censored)} rows, r has {len(r)}")
+    if not censored.any():
+        return r
+    r = np.asarray(r)
+    dtype = r.dtype if r.dtype in (np.float32, np.float64) else np.float32
+    out = np.empty((len(r), 4), dtype=dtype)
+    out[:, :3] = r[:, :3]
+    out[:, 3] = censored
+    return out
+
+
+def uncensored_count(offsets, r, sel=None) -> int:
+    """Samples of the lumitexels ``sel`` (None = all) that are not censored."""
+    total = sample_count(offsets, sel)
+    if np.shape(r)[1] <= 3 or total == 0:
+        return total
+    flag = np.asarray(r)[:, 3] != 0
+    if sel is None:
+        return total - int(flag[:int(offsets[-1])].sum())
+    return total - int(flag[sample_rows(offsets, sel)].sum())
 
 
 def combo_objective(params, t, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT,
@@ -512,7 +571,7 @@ def initial_guesses(offsets, u, v, r, sel, lobes: int = 1, max_rows: int = 200_0
         rho = np.full(3, 0.05)
         peak = np.full(3, 0.1)
     else:
-        q = r[rows].astype(np.float64) / np.maximum(u[rows, 2:3].astype(np.float64), 1e-3)
+        q = r[rows, :3].astype(np.float64) / np.maximum(u[rows, 2:3].astype(np.float64), 1e-3)
         rho = np.clip(np.percentile(q, 25, axis=0), 1e-4, lf.RHO_D_MAX)
         peak = np.maximum(np.percentile(q - rho, 99.5, axis=0), 1e-3)
     starts = []
@@ -672,6 +731,8 @@ def _assigned_kernel(basis, weights, cluster, sel, offsets, u, v, r, mat, out):
         p = basis[cluster[li]]
         e = 0.0
         for s in range(offsets[lum], offsets[lum + 1]):
+            if _censored(r, s):  # the RMS figures are over uncensored samples
+                continue
             dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
             dz = float(u[s, 2]) * v[s, 2]
             d0 = -float(r[s, 0])
@@ -742,14 +803,28 @@ def _combo_gn_kernel(params, t, sel, offsets, u, v, r, mat):
                 dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
                 dz = float(u[s, 2]) * v[s, 2]
                 row[:, :] = 0.0
+                pred0, pred1, pred2 = 0.0, 0.0, 0.0
                 for j in range(m):
                     tj = t[li, j]
                     if tj == 0.0:
                         continue
                     for c in range(3):
-                        _jac_into(params, j, c, dxy, dz, u[s, 2], jac)
+                        val = _jac_into(params, j, c, dxy, dz, u[s, 2], jac)
+                        if c == 0:
+                            pred0 += tj * val
+                        elif c == 1:
+                            pred1 += tj * val
+                        else:
+                            pred2 += tj * val
                         for k in range(p):
                             row[c, j * q + c * p + k] = tj * jac[j, c, k]
+                if _censored(r, s):  # inactive one-sided residuals have no Jacobian
+                    if pred0 >= r[s, 0]:
+                        row[0, :] = 0.0
+                    if pred1 >= r[s, 1]:
+                        row[1, :] = 0.0
+                    if pred2 >= r[s, 2]:
+                        row[2, :] = 0.0
                 for c in range(3):  # row[c] is non-zero only at channel-c parameters
                     for c2 in range(3):
                         mc = mat[c, c2]

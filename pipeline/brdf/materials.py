@@ -16,6 +16,11 @@ Steps (``MaterialFit.timings`` keys)
              kernel (plain normal equations accumulated next to the weighted ones)
 
 Lumitexels without samples: cluster as above, weight 1 on the cluster's own BRDF (basis slot 0).
+
+Censored samples (``censored``: saturated pixels, ``r`` a lower bound) take part with a
+one-sided residual in every fit, assignment and PFA objective, enter the projection only where
+the cluster BRDF under-predicts them (:func:`projection._censored_target`), and are left out of
+the RMS figures, which are over the uncensored samples.
 """
 from __future__ import annotations
 
@@ -204,7 +209,7 @@ def _rms(basis, weights, cluster, offsets, u, v, r, n_samples):
 
 
 def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialFitConfig(),
-                  progress=None, position=None) -> MaterialFit:
+                  progress=None, position=None, censored=None) -> MaterialFit:
     """Fit spatially varying materials to lumitexels (seed sections 5 - 7).
 
     Parameters
@@ -217,6 +222,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     position : (L, 3) float, optional surface positions: lumitexels without samples then take
         the cluster and weights of the nearest measured lumitexel on the surface (else of a
         texel 4-neighbour, else cluster 0 with its own BRDF)
+    censored : (S,) bool, optional: samples whose ``r`` is only a lower bound (clipped
+        highlights); None = none
 
     Returns
     -------
@@ -225,10 +232,10 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     cfg = config
     report = progress or (lambda step, frac: None)
     offsets = np.ascontiguousarray(offsets, dtype=np.int64)
-    u, v, r = ft._arrays(u, v, r)
+    u, v, r = ft._arrays(u, v, ft.with_censored(r, censored))
     n_lum = len(offsets) - 1
     counts = np.diff(offsets)
-    n_samples = int(offsets[-1])
+    n_samples = ft.uncensored_count(offsets, r)  # the RMS figures are over uncensored samples
     fill = nearest_measured(position, counts) if position is not None else None
     timings = {}
     auto_lobes = cfg.lobes == "auto"

@@ -154,6 +154,21 @@ def nnls_batch(a, b) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- projection
+@njit(cache=True, fastmath=False)
+def _censored_target(vals, r0, r1, r2):
+    """Eq. 7 target of a censored sample (its ``r`` a lower bound; see :mod:`fitting`).
+
+    The projection is linear least squares, so the one-sided residual is linearised at the
+    cluster BRDF (basis slot 0, ``vals[0]``): the sample enters the normal equations only when
+    that BRDF under-predicts the bound in some channel, with target ``max(bound, slot-0
+    prediction)`` per channel - an under-predicted channel is pulled up to the bound, an
+    over-predicted one is held at the cluster's value (no pull down from a mere lower bound).
+    Returns ``(t0, t1, t2, keep)``.
+    """
+    keep = vals[0, 0] < r0 or vals[0, 1] < r1 or vals[0, 2] < r2
+    return max(r0, vals[0, 0]), max(r1, vals[0, 1]), max(r2, vals[0, 2]), keep
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, out, sse):
     """NNLS weights ``out`` (n_sel, B) and plain SSEs ``sse`` (n_sel, 2): [:, 0] with the NNLS
@@ -184,6 +199,7 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
                 out[li, 0] = 1.0  # no samples: the cluster's own BRDF
                 continue
             rr = 0.0
+            used = 0  # samples in the normal equations (censored ones may all be left out)
             for j in range(m):
                 atb[j] = 0.0
                 gr[j] = 0.0
@@ -194,27 +210,40 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
                 dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
                 dz = float(u[s, 2]) * v[s, 2]
                 r0, r1, r2 = float(r[s, 0]), float(r[s, 1]), float(r[s, 2])  # no float32 squares
-                rr += r0 * r0 + r1 * r1 + r2 * r2
                 for j in range(m):
                     for c in range(3):
                         vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
+                cens = ft._censored(r, s)
+                if cens:
+                    r0, r1, r2, keep = _censored_target(vals, r0, r1, r2)
+                    if not keep:
+                        continue
+                else:
+                    rr += r0 * r0 + r1 * r1 + r2 * r2
+                used += 1
                 for j in range(m):
                     for c in range(3):
                         mv[j, c] = mat[c, 0] * vals[j, 0] + mat[c, 1] * vals[j, 1] + mat[c, 2] * vals[j, 2]
-                    atb[j] += mv[j, 0] * r[s, 0] + mv[j, 1] * r[s, 1] + mv[j, 2] * r[s, 2]
-                    gr[j] += vals[j, 0] * r[s, 0] + vals[j, 1] * r[s, 1] + vals[j, 2] * r[s, 2]
+                    atb[j] += mv[j, 0] * r0 + mv[j, 1] * r1 + mv[j, 2] * r2
+                    if not cens:
+                        gr[j] += vals[j, 0] * r[s, 0] + vals[j, 1] * r[s, 1] + vals[j, 2] * r[s, 2]
                     for i in range(j + 1):
                         q = mv[j, 0] * vals[i, 0] + mv[j, 1] * vals[i, 1] + mv[j, 2] * vals[i, 2]
-                        g = vals[j, 0] * vals[i, 0] + vals[j, 1] * vals[i, 1] + vals[j, 2] * vals[i, 2]
                         ata[j, i] += q
-                        gram[j, i] += g
                         if i != j:
                             ata[i, j] += q
-                            gram[i, j] += g
+                        if not cens:
+                            g = vals[j, 0] * vals[i, 0] + vals[j, 1] * vals[i, 1] + vals[j, 2] * vals[i, 2]
+                            gram[j, i] += g
+                            if i != j:
+                                gram[i, j] += g
             # Ridge towards the cluster BRDF (weight 1 on slot 0), scaled to the lumitexel's own
             # normal matrix: a few samples cannot pin m weights, and without it a basis BRDF
             # that is ~0 at every sampled direction gets an unbounded weight which then
             # explodes under new lights and views.
+            if used == 0:  # only censored samples, all over-predicted: the cluster's own BRDF
+                out[li, 0] = 1.0
+                continue
             reg = 0.0
             for j in range(m):
                 reg += ata[j, j]
@@ -252,10 +281,15 @@ def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat,
                 for j in range(m):
                     for c in range(3):
                         vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
+                r0, r1, r2 = r[s, 0], r[s, 1], r[s, 2]
+                if ft._censored(r, s):
+                    r0, r1, r2, keep = _censored_target(vals, float(r0), float(r1), float(r2))
+                    if not keep:
+                        continue
                 for j in range(m):
                     for c in range(3):
                         mv[j, c] = mat[c, 0] * vals[j, 0] + mat[c, 1] * vals[j, 1] + mat[c, 2] * vals[j, 2]
-                    atb_all[li, j] += mv[j, 0] * r[s, 0] + mv[j, 1] * r[s, 1] + mv[j, 2] * r[s, 2]
+                    atb_all[li, j] += mv[j, 0] * r0 + mv[j, 1] * r1 + mv[j, 2] * r2
                     for i in range(j + 1):
                         q = mv[j, 0] * vals[i, 0] + mv[j, 1] * vals[i, 1] + mv[j, 2] * vals[i, 2]
                         ata_all[li, j, i] += q
@@ -320,6 +354,8 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
             e0 = 0.0
             e1 = 0.0
             for s in range(offsets[lum], offsets[lum + 1]):
+                if ft._censored(r, s):  # the RMS figures are over uncensored samples
+                    continue
                 dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]
                 dz = float(u[s, 2]) * v[s, 2]
                 for c in range(3):

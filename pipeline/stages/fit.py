@@ -58,7 +58,8 @@ def run(ctx, config: MaterialFitConfig) -> dict:
     reporter = _StepProgress()
     try:
         fit = fit_materials(offsets, arrays["u"], arrays["v"], arrays["r"], np.asarray(arrays["texel"]),
-                            config, progress=reporter, position=np.asarray(arrays["position"]))
+                            config, progress=reporter, position=np.asarray(arrays["position"]),
+                            censored=arrays.get("censored"))
     finally:
         reporter.close()
     out = ctx.output_dir()

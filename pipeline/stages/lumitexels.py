@@ -22,7 +22,9 @@ this layout): ``texel`` (L, 2) int32 (column, row; row 0 = top), ``face`` (L,) i
 unit interpolated, ``frame`` (L, 3, 3) rows (t, b, n) of :func:`pipeline.conventions.shading_frames`,
 ``offsets`` (L+1,) int64 (lumitexel i has samples ``offsets[i]:offsets[i+1]``, sorted by
 lumitexel then shot), ``u`` (S, 3) local light direction, ``v`` (S, 3) local view direction,
-``r`` (S, 3), ``shot`` (S,) int16 shot index.
+``r`` (S, 3), ``shot`` (S,) int16 shot index, ``censored`` (S,) uint8: 1 for a sample whose
+footprint has a clipped pixel (``Config.keep_saturated``), its ``r`` then a lower bound (the
+bilinear colour of the clipped pixels, i.e. the clip level where the footprint is all clipped).
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ import math
 import multiprocessing
 import os
 import shutil
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,11 +105,19 @@ class Config:
     footprint: int = 2
     """Saturation neighbourhood of a lookup: 2 (the bilinear 2x2) or 3 (3x3 around the pixel)."""
 
+    keep_saturated: bool = True
+    """Keep samples whose footprint has a clipped pixel as censored observations (``censored``
+    flag; their ``r`` is the bilinear colour of the clipped footprint, a lower bound of the true
+    value, equal to the clip level where all four pixels are clipped). The fit then penalises
+    only under-prediction of them (:mod:`pipeline.brdf.fitting`). False: reject them."""
+
     min_samples: int = 6
     """Lumitexels with fewer samples are counted in the figures (they stay in the table)."""
 
-    chunk: int = 1_000_000
-    """Lumitexels per batch of ray queries (bounds memory; Embree wants large batches)."""
+    chunk: int = 262_144
+    """Lumitexels per batch of ray queries (bounds memory). Embree is as fast on the ~100 k rays
+    this gives as on millions, and the batch's numpy temporaries (~20 arrays) stay nearer the
+    cache: ~10% faster per shot than 1 M. Any value gives the same table."""
 
     workers: int = min(os.cpu_count() or 1, 8)
     """Processes sampling shots in parallel (one Embree scene each: embreex casts on one core
@@ -148,10 +159,9 @@ def _bilinear(image, clipped, pixels, footprint, out, status):
         else:
             saturated = (clipped[y0, x0] or clipped[y0, x0 + 1] or clipped[y0 + 1, x0]
                          or clipped[y0 + 1, x0 + 1])
-        if saturated:
-            status[i] = SATURATED
-            continue
-        status[i] = OK
+        # A saturated footprint still gets its colour: every pixel is at most its true value,
+        # so the bilinear colour is a lower bound of the true one (censored samples).
+        status[i] = SATURATED if saturated else OK
         for c in range(3):
             top = (1.0 - fx) * image[y0, x0, c] + fx * image[y0, x0 + 1, c]
             bottom = (1.0 - fx) * image[y0 + 1, x0, c] + fx * image[y0 + 1, x0 + 1, c]
@@ -171,7 +181,8 @@ def bilinear_lookup(image: np.ndarray, clipped: np.ndarray, pixels: np.ndarray, 
 
     Returns
     -------
-    values : (n, 3) float64, valid where ``status == OK``.
+    values : (n, 3) float64, valid where ``status == OK``; a lower bound of the true colour
+        where ``SATURATED`` (clipped pixels read at most their true value).
     status : (n,) int8: OK, OUTSIDE (the 2x2 leaves the image, or NaN), NONFINITE (a NaN or inf
         in the 2x2), SATURATED.
     """
@@ -245,6 +256,7 @@ class ShotSamples:
     u, v : (m, 3) float32, local light and view directions.
     r : (m, 3) float32, ``pixel / (exposure * intensity * falloff)``.
     rejected : dict reason -> int, for :data:`REASONS`.
+    censored : (m,) uint8, 1 for a kept saturated sample (``r`` is then a lower bound).
     """
 
     lumitexel: np.ndarray
@@ -252,6 +264,11 @@ class ShotSamples:
     v: np.ndarray
     r: np.ndarray
     rejected: dict
+    censored: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.censored is None:
+            self.censored = np.zeros(len(self.lumitexel), np.uint8)
 
 
 def reflected(pixel: np.ndarray, exposure: float, intensity: np.ndarray, falloff: np.ndarray) -> np.ndarray:
@@ -277,7 +294,7 @@ def reflected(pixel: np.ndarray, exposure: float, intensity: np.ndarray, falloff
 def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, caster: RayCaster,
                 grazing_cos: float = 0.05, footprint: int = 2, chunk: int = 1_000_000,
                 zbuf: np.ndarray | None = None, edge_tolerance: float = 0.01,
-                depth_visibility: bool = False) -> ShotSamples:
+                depth_visibility: bool = False, keep_saturated: bool = False) -> ShotSamples:
     """The samples one shot gives every lumitexel (seed section 4).
 
     Parameters
@@ -286,7 +303,8 @@ def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, 
     shot : ``pipeline.manifest.Shot`` (camera, light, exposure).
     image, clipped : from :func:`pipeline.imageio.read_linear`.
     caster : ray caster of the mesh.
-    grazing_cos, footprint, chunk, edge_tolerance, depth_visibility : see :class:`Config`.
+    grazing_cos, footprint, chunk, edge_tolerance, depth_visibility, keep_saturated : see
+        :class:`Config` (here ``keep_saturated`` defaults to False: saturated samples rejected).
     zbuf : (h, w) optional depth buffer of the shot (:func:`pipeline.geometry.sampling.depth_buffer`);
         without it the silhouette test is skipped.
 
@@ -322,8 +340,9 @@ def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, 
         values, status = bilinear_lookup(image, clipped, pixels, footprint)
         keep = status != OUTSIDE
         rejected["outside_image"] += int((~keep).sum())
-        index, to_light, falloff, distance, incoming, values, status, pixels, depth = (
-            a[keep] for a in (index, to_light, falloff, distance, incoming, values, status, pixels, depth))
+        if not keep.all():  # usually all inside (object-centric shots): skip nine no-op copies
+            index, to_light, falloff, distance, incoming, values, status, pixels, depth = (
+                a[keep] for a in (index, to_light, falloff, distance, incoming, values, status, pixels, depth))
 
         geometric = surface.geometric[start:stop]
         if zbuf is not None and edge_tolerance > 0:
@@ -349,18 +368,22 @@ def sample_shot(surface: Surface, shot, image: np.ndarray, clipped: np.ndarray, 
         index, falloff, incoming, values, status = (a[keep] for a in (index, falloff, incoming, values, status))
 
         rejected["nonfinite"] += int((status == NONFINITE).sum())
-        rejected["saturated"] += int((status == SATURATED).sum())
-        keep = status == OK
-        index, falloff, incoming, values = (a[keep] for a in (index, falloff, incoming, values))
+        if keep_saturated:  # kept as censored samples (the colour a lower bound)
+            keep = (status == OK) | (status == SATURATED)
+        else:
+            rejected["saturated"] += int((status == SATURATED).sum())
+            keep = status == OK
+        index, falloff, incoming, values, status = (a[keep] for a in (index, falloff, incoming, values, status))
         r = reflected(values, shot.exposure, light.intensity, falloff)
         keep = np.isfinite(r).all(axis=1)  # e.g. a zero-intensity channel
         rejected["nonfinite"] += int((~keep).sum())
-        index, incoming, r = index[keep], incoming[keep], r[keep]
+        index, incoming, r, status = index[keep], incoming[keep], r[keep], status[keep]
         kept.append((start + index, incoming.astype(np.float32), view[index].astype(np.float32),
-                     r.astype(np.float32)))
-    lumitexel, u, v, r = (np.concatenate(parts) for parts in zip(*kept)) if kept else (
-        np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32))
-    return ShotSamples(lumitexel.astype(np.int64), u, v, r, rejected)
+                     r.astype(np.float32), (status == SATURATED).astype(np.uint8)))
+    lumitexel, u, v, r, censored = (np.concatenate(parts) for parts in zip(*kept)) if kept else (
+        np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
+        np.zeros(0, np.uint8))
+    return ShotSamples(lumitexel.astype(np.int64), u, v, r, rejected, censored)
 
 
 # --------------------------------------------------------------------------- the atlas of the stage
@@ -431,58 +454,135 @@ def _save(folder: Path, name: str, array: np.ndarray) -> Path:
     return path
 
 
-@njit(cache=True)
-def _scatter_rows(lumitexel, values, offsets, filled, out):
-    """``out[offsets[i] + filled[i]] = values[j]`` for ``i = lumitexel[j]``, then ``filled[i] += 1``.
+#: Samples per output block of :func:`assemble_samples` (~80 MB of buffers).
+SAMPLE_BLOCK = 2_000_000
 
-    One sequential pass (the rows rise with ``lumitexel``); numpy's fancy-index assignment of the
-    same rows costs ~10x more on the ~50 M samples of a 2k capture.
+
+class _RowReader:
+    """Row ranges of a 2-D ``.npy`` file read with plain file reads.
+
+    Not a memory map on purpose: mapped pages of the ~2 GB of per-shot samples would stay
+    resident in the process (and count against its memory) until the map is closed.
     """
+
+    def __init__(self, path: Path):
+        self._file = open(path, "rb")
+        version = np.lib.format.read_magic(self._file)
+        header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, self.dtype = header(self._file)
+        if fortran or len(shape) != 2:
+            raise ValueError(f"{path}: expected a C-ordered 2-D array, got shape {shape}")
+        self.columns = shape[1]
+        self._data = self._file.tell()
+
+    def read(self, lo: int, hi: int) -> np.ndarray:
+        """Rows ``lo:hi`` as an array ``(hi - lo, columns)``."""
+        self._file.seek(self._data + lo * self.columns * self.dtype.itemsize)
+        return np.fromfile(self._file, dtype=self.dtype, count=(hi - lo) * self.columns).reshape(hi - lo, self.columns)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+@njit(cache=True)
+def _claim_rows(lumitexel, offsets, filled):
+    """Rows ``(m,)`` int64 ``offsets[i] + filled[i]`` for ``i = lumitexel[j]``, then ``filled[i] += 1``.
+
+    ``lumitexel`` (m,) int (unique), ``offsets`` (n+1,) int64 and ``filled`` (n,) int64 are
+    relative to the block being filled.
+    """
+    rows = np.empty(lumitexel.shape[0], dtype=np.int64)
     for j in range(lumitexel.shape[0]):
         i = lumitexel[j]
-        row = offsets[i] + filled[i]
-        for c in range(values.shape[1]):
-            out[row, c] = values[j, c]
+        rows[j] = offsets[i] + filled[i]
         filled[i] += 1
+    return rows
+
+
+@njit(cache=True)
+def _scatter_rows(rows, values, out):
+    """``out[rows[j]] = values[j]``: ``rows`` (m,) int64, ``values`` (m, c), ``out`` (k, c).
+
+    One pass; numpy's fancy-index assignment of the same rows costs several times more on the
+    ~50 M samples of a 2k capture.
+    """
+    for j in range(rows.shape[0]):
+        for c in range(values.shape[1]):
+            out[rows[j], c] = values[j, c]
 
 
 def assemble_samples(folder: Path, spill: Path, count: int, shot_files: list, shot_ids: list) -> tuple[dict, np.ndarray]:
-    """Merge per-shot sample files into the sorted table, one output array at a time.
+    """Merge per-shot sample files into the sorted table, in blocks of lumitexels.
 
-    Each shot's lumitexel indices are unique and shots come in order, so scattering shot by shot
-    at ``offsets[i] + filled[i]`` sorts by lumitexel then shot without an argsort, and only one
-    output array is resident at a time.
+    Each shot's lumitexel indices are unique and ascending and shots come in order, so scattering
+    shot by shot at ``offsets[i] + filled[i]`` sorts by lumitexel then shot without an argsort.
+    Only one block of each output (:data:`SAMPLE_BLOCK` rows) and the shots' lumitexel indices
+    are resident; the samples are read and the outputs written sequentially.
+
+    Parameters
+    ----------
+    folder : where ``offsets``, ``u``, ``v``, ``r``, ``shot`` ``.npy`` go.
+    spill : the per-shot files' folder (removed at the end).
+    count : L, the number of lumitexels.
+    shot_files : per shot, dict ``lumitexel`` (m,) int64, ``u``, ``v``, ``r`` (m, 3) float32,
+        ``censored`` (m, 1) uint8 -> Path.
+    shot_ids : per shot, the index stored in ``shot``.
 
     Returns
     -------
-    files : dict name -> Path of ``offsets``, ``u``, ``v``, ``r``, ``shot``.
+    files : dict name -> Path of ``offsets``, ``u``, ``v``, ``r``, ``shot``, ``censored``.
     counts : (L,) int64 samples per lumitexel.
     """
     counts = np.zeros(count, dtype=np.int64)
-    for files in shot_files:
-        counts[np.load(files["lumitexel"])] += 1
+    lumitexels = [np.load(files["lumitexel"]) for files in shot_files]  # (m_s,) ascending, unique
+    for lumitexel in lumitexels:
+        counts[lumitexel] += 1
     offsets = np.zeros(count + 1, dtype=np.int64)
     np.cumsum(counts, out=offsets[1:])
     total = int(offsets[-1])
     paths = {"offsets": _save(folder, "offsets", offsets)}
-    for name, shape, dtype in (("u", (total, 3), np.float32), ("v", (total, 3), np.float32),
-                               ("r", (total, 3), np.float32), ("shot", (total,), np.int16)):
-        path = folder / f"{name}.npy"
-        out = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
-        filled = np.zeros(count, dtype=np.int64)
-        columns = shape[1] if len(shape) > 1 else 1
-        target = np.asarray(out).reshape(total, columns)  # plain view of the map, (S, c), for numba
-        for files, shot_id in zip(shot_files, shot_ids):
-            lumitexel = np.load(files["lumitexel"])
-            if name == "shot":
-                values = np.full((len(lumitexel), 1), shot_id, dtype=dtype)
-            else:
-                values = np.load(files[name]).astype(dtype, copy=False)
-            _scatter_rows(lumitexel, values.reshape(len(lumitexel), columns), offsets, filled, target)
-        del target
-        out.flush()
-        del out
-        paths[name] = path
+    columns = {"u": 3, "v": 3, "r": 3, "shot": 1, "censored": 1}
+    dtypes = {"u": np.float32, "v": np.float32, "r": np.float32, "shot": np.int16, "censored": np.uint8}
+    outputs = {}
+    for name in columns:
+        paths[name] = folder / f"{name}.npy"
+        outputs[name] = open(paths[name], "wb")
+        shape = (total, 3) if columns[name] == 3 else (total,)
+        np.lib.format.write_array_header_1_0(outputs[name], {
+            "descr": np.lib.format.dtype_to_descr(np.dtype(dtypes[name])), "fortran_order": False, "shape": shape})
+    readers = [{name: _RowReader(files[name]) for name in ("u", "v", "r", "censored")} for files in shot_files]
+    cursor = np.zeros(len(shot_files), dtype=np.int64)
+    try:
+        # Block by block of lumitexels (~SAMPLE_BLOCK samples): every shot contributes one
+        # contiguous run of its (sorted) rows, scattered into in-cache buffers that are then
+        # appended to the files. Sequential reads and writes, memory bounded by the block.
+        start = 0
+        while start < count:
+            stop = int(np.searchsorted(offsets, offsets[start] + SAMPLE_BLOCK, side="right")) - 1
+            stop = min(max(stop, start + 1), count)
+            base, rows = int(offsets[start]), int(offsets[stop] - offsets[start])
+            local = offsets[start:stop + 1] - base
+            buffers = {name: np.empty((rows, columns[name]), dtype=dtypes[name]) for name in columns}
+            filled = np.zeros(stop - start, dtype=np.int64)
+            for s, (shot_id, reader) in enumerate(zip(shot_ids, readers)):
+                lo = int(cursor[s])
+                hi = lo + int(np.searchsorted(lumitexels[s][lo:], stop))
+                cursor[s] = hi
+                if hi == lo:
+                    continue
+                rows_of = _claim_rows(lumitexels[s][lo:hi] - start, local, filled)
+                for name in ("u", "v", "r", "censored"):
+                    _scatter_rows(rows_of, reader[name].read(lo, hi), buffers[name])
+                buffers["shot"][rows_of] = shot_id
+            for name in columns:
+                outputs[name].write(buffers[name].data)
+            start = stop
+    finally:
+        for name in columns:
+            outputs[name].close()
+        for reader in readers:
+            for r in reader.values():
+                r.close()
     shutil.rmtree(spill, ignore_errors=True)
     return paths, counts
 
@@ -498,6 +598,8 @@ def figures_of(counts: np.ndarray, rejected: dict, min_samples: int) -> dict:
     seen = counts[counts > 0]
     figures["samples_per_seen_lumitexel_mean"] = float(seen.mean()) if len(seen) else 0.0
     figures.update({f"rejected_{reason}": int(rejected[reason]) for reason in REASONS})
+    # Saturated samples kept as censored observations (Config.keep_saturated); 0 when rejected.
+    figures["censored_saturated"] = int(rejected.get("censored_saturated", 0))
     return figures
 
 
@@ -560,10 +662,12 @@ def sample_and_spill(job: ShotJob, shot) -> tuple[dict, dict]:
     image, clipped = read_linear(shot.image, job.settings["color_space"], job.settings["saturation"])
     zbuf = depth_buffer(job.vertices, job.faces, shot.camera) if config.edge_tolerance > 0 else None
     samples = sample_shot(job.surface, shot, image, clipped, job.caster, config.grazing_cos, config.footprint,
-                          config.chunk, zbuf, config.edge_tolerance, config.depth_visibility)
+                          config.chunk, zbuf, config.edge_tolerance, config.depth_visibility,
+                          config.keep_saturated)
     del image, clipped, zbuf
     files = {name: _save(job.spill, f"{shot.name}_{name}", getattr(samples, name))
              for name in ("lumitexel", "u", "v", "r")}
+    files["censored"] = _save(job.spill, f"{shot.name}_censored", samples.censored.reshape(-1, 1))  # 2-D: _RowReader
     return samples.rejected, files
 
 
@@ -603,7 +707,8 @@ def sample_all_shots(job: ShotJob, shots: list, workers: int = 1) -> list[tuple[
     written once to ``job.spill`` and memory-mapped by every worker (shared page cache, no
     per-task copies); a task carries one shot and returns its rejection counts and file paths.
     ``spawn``, not ``fork``: a parent that has run a numba ``prange`` has started GNU OpenMP
-    threads, and a forked child using OpenMP then aborts.
+    threads, and a forked child using OpenMP then aborts. As with any spawn pool, a script that
+    runs the stage must guard its top level with ``if __name__ == "__main__":``.
 
     Returns
     -------
@@ -620,13 +725,16 @@ def sample_all_shots(job: ShotJob, shots: list, workers: int = 1) -> list[tuple[
     inputs = {name: _save(job.spill, f"_input_{name}", array) for name, array in
               (("position", surface.position), ("geometric", surface.geometric), ("frame", surface.frame))}
     threads = max(1, (os.cpu_count() or 1) // workers)
-    context = multiprocessing.get_context("spawn")
     results = []
-    with progress(len(shots), "lumitexels: shots") as bar, context.Pool(
-            workers, _worker_init, (inputs, job.vertices, job.faces, job.settings, job.config, job.spill,
-                                    threads)) as pool:
-        # imap keeps the shot order (the table's sort relies on it); chunksize 1 balances load.
-        for result in pool.imap(_worker_sample, shots, chunksize=1):
+    # An executor, not multiprocessing.Pool: a worker that dies (e.g. a script without the
+    # ``if __name__ == "__main__"`` guard spawn needs) raises BrokenProcessPool instead of
+    # being respawned forever.
+    with progress(len(shots), "lumitexels: shots") as bar, ProcessPoolExecutor(
+            workers, multiprocessing.get_context("spawn"), _worker_init,
+            (inputs, job.vertices, job.faces, job.settings, job.config, job.spill, threads)) as pool:
+        # map yields in submission order (the table's sort relies on the shot order), one shot
+        # per task so the two workers stay balanced.
+        for result in pool.map(_worker_sample, shots):
             results.append(result)
             bar.update()
     for path in inputs.values():
@@ -671,9 +779,10 @@ def run(ctx, config: Config) -> dict:
         for reason, n in shot_rejected.items():
             rejected[reason] += n
         shot_files.append(shot_paths)
-    del job
+    del job, surface, position, normal  # ~0.7 GB at 8 M lumitexels, not needed by the merge
     sample_paths, counts = assemble_samples(folder, spill, len(texels.face), shot_files, [s.index for s in shots])
     files.update(sample_paths)
+    rejected["censored_saturated"] = int(np.load(sample_paths["censored"], mmap_mode="r").sum(dtype=np.int64))
 
     prim = ctx.pipeline_prim()
     usdio.set_data_paths(prim, {name: ctx.asset_path(path) for name, path in files.items()})

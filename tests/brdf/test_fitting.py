@@ -69,3 +69,68 @@ def test_empty_lumitexels_are_harmless():
     assert empty.any() and np.all(err[empty] == 0) and np.all(np.isfinite(err))
     sel = ft.select_lumitexels(d.offsets, d.u, d.v, 1000)
     assert not np.any(empty[sel])
+
+
+def _clipped(d, level=0.3):
+    """Lumitexels with their highlights clipped at ``level``: values and the censoring flag."""
+    censored = (d.r >= level).any(axis=1)
+    r = d.r.copy()
+    r[censored] = np.minimum(r[censored], np.float32(level))
+    return r, censored
+
+
+def test_censored_samples_are_one_sided_and_gradient_matches_finite_differences():
+    d = sy.make_lumitexels(2, width=8, height=8, seed=4)
+    r, censored = _clipped(d, 0.1)
+    assert 0.01 < censored.mean() < 0.5
+    rc = ft.with_censored(r, censored)
+    assert rc.shape == (len(r), 4) and ft.with_censored(r, None) is r
+    assert ft.with_censored(r, np.zeros(len(r), bool)) is r  # nothing censored: the old arrays
+    assert ft.uncensored_count(d.offsets, rc) == int((~censored).sum())
+    p = np.stack([sy.MATERIAL_LIBRARY["red plastic"], sy.MATERIAL_LIBRARY["blue matte"]]) * 1.05
+    t = np.random.default_rng(0).uniform(0, 1, (64, 2))
+    sse, g, _ = ft.combo_objective(p, t, d.offsets, d.u, d.v, rc)
+    # By hand: censored channels count only where under-predicted.
+    pred = t[:, :1].repeat(np.diff(d.offsets), 0) * lf.radiance(p[0], d.u, d.v) \
+        + t[:, 1:].repeat(np.diff(d.offsets), 0) * lf.radiance(p[1], d.u, d.v)
+    res = pred - r
+    res[censored] = np.minimum(res[censored], 0.0)
+    m = ft.error_matrix()
+    np.testing.assert_allclose(sse, np.einsum("sc,cd,sd->", res, m, res), rtol=1e-6)
+    num = np.zeros_like(g)
+    for idx in np.ndindex(p.shape):
+        h = 1e-6 * max(1.0, abs(p[idx]))
+        pp, pm = p.copy(), p.copy()
+        pp[idx] += h
+        pm[idx] -= h
+        num[idx] = (ft.combo_objective(pp, t, d.offsets, d.u, d.v, rc)[0]
+                    - ft.combo_objective(pm, t, d.offsets, d.u, d.v, rc)[0]) / (2 * h)
+    np.testing.assert_allclose(g, num, rtol=1e-4, atol=1e-9)
+    # The per-lumitexel errors use the same one-sided residual; the plain SSE skips them.
+    err = ft.lumitexel_errors(p, d.offsets, d.u, d.v, rc)
+    lum = np.repeat(np.arange(64), np.diff(d.offsets))
+    for k in range(2):
+        rk = lf.radiance(p[k], d.u, d.v) - r
+        rk[censored] = np.minimum(rk[censored], 0.0)
+        e = np.bincount(lum, np.einsum("sc,cd,sd->s", rk, m, rk), 64) / np.maximum(np.diff(d.offsets), 1)
+        np.testing.assert_allclose(err[:, k], e, rtol=1e-4, atol=1e-9)
+    sse_plain = ft.assigned_sse(p[:1, None], np.ones((64, 1)), np.zeros(64, np.int32), d.offsets, d.u, d.v, rc)
+    plain = (lf.radiance(p[0], d.u, d.v) - r) ** 2
+    np.testing.assert_allclose(sse_plain.sum(), plain[~censored].sum(), rtol=1e-5)
+
+
+def test_censored_fit_recovers_the_clipped_lobe_height():
+    truth = sy.MATERIAL_LIBRARY["red plastic"]
+    d = sy.make_lumitexels(truth[None], width=20, height=20, samples=40, variation=0.0, noise=0.0, seed=5)
+    level = np.float32(np.percentile(d.r.max(axis=1), 97))
+    r, censored = _clipped(d, level)
+    exact = ft.fit_brdf(d.offsets, d.u, d.v, d.r)
+    naive = ft.fit_brdf(d.offsets, d.u, d.v, r)
+    cens = ft.fit_brdf(d.offsets, d.u, d.v, ft.with_censored(r, censored))
+    peak = d.r.max(axis=1) >= level
+    top = lambda p: lf.radiance(p, d.u[peak], d.v[peak]).mean()
+    want = d.r[peak].mean()
+    # Taking clipped values as exact flattens the lobe; as lower bounds it comes back.
+    assert abs(top(cens.params) - want) < 0.5 * abs(top(naive.params) - want)
+    assert top(cens.params) > top(naive.params)
+    np.testing.assert_allclose(cens.params[:, 3], exact.params[:, 3], rtol=0.1)

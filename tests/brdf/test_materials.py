@@ -96,3 +96,20 @@ def test_single_material_with_clipped_highlights_converges():
     res = mt.fit_materials(d.offsets, d.u, d.v, r, d.texel, cfg)
     assert np.isfinite(res.rms_projected) and res.rms_projected < res.rms_single
     assert np.all(np.isfinite(res.basis_params)) and np.all(res.weights >= 0)
+
+
+def test_censored_highlights_raise_the_fitted_lobe_and_leave_the_rms_uncensored():
+    d = sy.make_lumitexels(sy.MATERIAL_LIBRARY["red plastic"][None], width=12, height=12,
+                           samples=80, seed=8)
+    censored = (d.r >= 0.3).any(axis=1)
+    r = np.minimum(d.r, np.float32(0.3))
+    cfg = mt.MaterialFitConfig(materials=1, subset_size=100, pfa_iterations=10, pfa_subset=100)
+    naive = mt.fit_materials(d.offsets, d.u, d.v, r, d.texel, cfg)
+    same = mt.fit_materials(d.offsets, d.u, d.v, r, d.texel, cfg, censored=np.zeros(len(r), bool))
+    assert same.rms_pfa == naive.rms_pfa and np.array_equal(same.weights, naive.weights)
+    cens = mt.fit_materials(d.offsets, d.u, d.v, r, d.texel, cfg, censored=censored)
+    assert np.all(np.isfinite(cens.basis_params)) and np.all(cens.weights >= 0)
+    from pipeline.brdf import lafortune as lf
+    peak = lambda res: lf.radiance(res.cluster_params[0].astype(np.float64), d.u[censored], d.v[censored]).mean()
+    assert peak(cens) > peak(naive) and peak(cens) >= 0.3
+    assert np.isfinite(cens.rms_projected) and cens.rms_projected < cens.rms_single

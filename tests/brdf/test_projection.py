@@ -135,3 +135,34 @@ def test_multiscale_projection_keeps_the_cluster_brdf_and_fills_unmeasured():
     assert empty.any() and np.all(w[empty].sum(axis=1) > 0.5)
     pred = w[:, 0] + 1.2 * w[:, 1]  # rho_d scale relative to the cluster BRDF
     assert np.median(np.abs(pred[~empty] - 1.0)) < 0.1
+
+
+def test_censored_samples_enter_the_projection_only_where_under_predicted():
+    from pipeline.brdf import lafortune as lf
+
+    truth = sy.MATERIAL_LIBRARY["red plastic"]
+    d = sy.make_lumitexels(truth[None], width=6, height=6, samples=30, variation=0.0, noise=0.0, seed=3)
+    basis = truth[None, None].astype(np.float64)  # one cluster, one basis BRDF (the truth)
+    nb, cluster = np.array([1]), np.zeros(36, np.int32)
+    pred = lf.radiance(truth, d.u, d.v).astype(np.float32)
+    censored = np.zeros(len(pred), bool)
+    censored[::5] = True
+    w_exact, sse_exact = pj.project(basis, nb, cluster, d.offsets, d.u, d.v, pred, ridge=0.0, return_sse=True)
+    np.testing.assert_allclose(w_exact[:, 0], 1.0, rtol=1e-5)
+    # Over-predicted bounds (half the value) carry no information: same weights, no SSE from them.
+    low = pred.copy()
+    low[censored] *= 0.5
+    w_low, sse_low = pj.project(basis, nb, cluster, d.offsets, d.u, d.v, ft.with_censored(low, censored),
+                                ridge=0.0, return_sse=True)
+    np.testing.assert_allclose(w_low[:, 0], 1.0, rtol=1e-5)
+    assert np.all(sse_low < 1e-5) and np.all(sse_exact < 1e-5)  # normal-equation round-off only
+    # Under-predicted bounds (twice the value) pull the weights up.
+    high = pred.copy()
+    high[censored] *= 2.0
+    w_high = pj.project(basis, nb, cluster, d.offsets, d.u, d.v, ft.with_censored(high, censored), ridge=0.0)
+    assert np.all(w_high[:, 0] > 1.0)
+    # Pooled and two-scale projections use the same normal equations.
+    neighbours, weights = pj.texel_neighbours(d.texel, 1)
+    w_pool, _ = pj.project_pooled(basis, nb, cluster, d.offsets, d.u, d.v, ft.with_censored(low, censored),
+                                  neighbours, weights, ridge=0.0)
+    np.testing.assert_allclose(w_pool[:, 0], 1.0, rtol=1e-5)

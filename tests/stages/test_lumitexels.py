@@ -192,11 +192,14 @@ def ball(tmp_path_factory, ball_dir):
     return assemble(ball_dir / "capture.json", tmp_path_factory.mktemp("ball"), lumitexels.Config())
 
 
-def test_ball_rejects_saturated_samples_and_keeps_the_rest(ball, ball_dir):
+def test_ball_censors_saturated_samples_and_keeps_the_rest(ball, ball_dir):
     figures, arrays, stage = ball
     cut = lumitexels.Config().grazing_cos
     shots = usdio.read_shots(stage)
-    assert len(shots) == 80 and figures["rejected_saturated"] > 0
+    # keep_saturated (the default): clipped highlights stay, flagged, none is rejected.
+    assert len(shots) == 80 and figures["censored_saturated"] > 0 and figures["rejected_saturated"] == 0
+    censored = np.asarray(arrays["censored"])
+    assert censored.shape == (figures["samples"],) and int(censored.sum()) == figures["censored_saturated"]
     frames = np.asarray(arrays["frame"]).astype(np.float64)
     position = np.asarray(arrays["position"]).astype(np.float64)
     camera = shots[0].camera
@@ -219,25 +222,60 @@ def test_ball_rejects_saturated_samples_and_keeps_the_rest(ball, ball_dir):
     assert figures["texels_without_samples"] >= int((vz <= cut).sum()) > 0.3 * len(counts)
 
 
-def test_ball_kept_samples_have_no_clipped_pixel_in_their_footprint(ball, ball_dir):
+def test_ball_uncensored_samples_have_no_clipped_pixel_in_their_footprint(ball, ball_dir):
     _, arrays, stage = ball
     shots = usdio.read_shots(stage)
     settings = usdio.capture_settings(stage)
     rows = samples_of(arrays)
     shot_of = np.asarray(arrays["shot"])
+    censored = np.asarray(arrays["censored"]).astype(bool)
     position = np.asarray(arrays["position"]).astype(np.float64)
-    clipped_seen = 0
-    for shot in shots[::8]:
+    clipped_seen = censored_seen = 0
+    for shot in shots:
         _, clipped = read_linear(shot.image, settings["color_space"], settings["saturation"])
         clipped_seen += clipped.sum()
-        mine = rows[shot_of == shot.index]
-        pixels, _ = conventions.project(position[mine], shot.camera.K, shot.camera.world_to_camera)
+        mine = shot_of == shot.index
+        pixels, _ = conventions.project(position[rows[mine]], shot.camera.K, shot.camera.world_to_camera)
         x0 = np.floor(pixels[:, 0] - 0.5).astype(int)
         y0 = np.floor(pixels[:, 1] - 0.5).astype(int)
+        hit = np.zeros(len(x0), bool)
         for dy in (0, 1):
             for dx in (0, 1):
-                assert not clipped[y0 + dy, x0 + dx].any()
-    assert clipped_seen > 0
+                hit |= clipped[y0 + dy, x0 + dx]
+        # Uncensored samples have no clipped pixel in the bilinear footprint; censored ones do
+        # (up to the float32 positions moving a footprint by a pixel).
+        assert not hit[~censored[mine]].any()
+        censored_seen += int(hit[censored[mine]].sum())
+    assert clipped_seen > 0 and censored_seen >= 0.98 * int(censored.sum()) > 0
+
+
+def test_ball_censored_samples_are_the_rejected_ones_with_a_lower_bound(ball, ball_dir):
+    from pipeline.geometry.mesh import face_normals
+    from pipeline.geometry.sampling import depth_buffer
+
+    _, arrays, stage = ball
+    shots = usdio.read_shots(stage)
+    settings = usdio.capture_settings(stage)
+    shot_of = np.asarray(arrays["shot"])
+    censored = np.asarray(arrays["censored"]).astype(bool)
+    shot = shots[int(np.bincount(shot_of[censored], minlength=len(shots)).argmax())]  # most clipped
+    mesh = usdio.read_mesh(stage)
+    face = np.asarray(arrays["face"])
+    surface = lumitexels.Surface(np.asarray(arrays["position"]).astype(np.float64),
+                                 np.asarray(arrays["normal"]).astype(np.float64),
+                                 face_normals(mesh.vertices, mesh.faces)[face], np.asarray(arrays["frame"]))
+    image, clipped = read_linear(shot.image, settings["color_space"], settings["saturation"])
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    zbuf = depth_buffer(mesh.vertices, mesh.faces, shot.camera)
+    kept = lumitexels.sample_shot(surface, shot, image, clipped, caster, zbuf=zbuf, keep_saturated=True)
+    old = lumitexels.sample_shot(surface, shot, image, clipped, caster, zbuf=zbuf)  # keep_saturated=False
+    flag = kept.censored.astype(bool)
+    assert flag.sum() == old.rejected["saturated"] > 0 and kept.rejected["saturated"] == 0
+    assert np.array_equal(kept.lumitexel[~flag], old.lumitexel)
+    assert np.array_equal(kept.r[~flag], old.r) and not old.censored.any()
+    # A fully clipped footprint reads the clip level: in reflected units, at or above every
+    # uncensored sample of the same shot (same light, same exposure) that is that bright.
+    assert np.all(np.isfinite(kept.r[flag])) and kept.r[flag].max() >= old.r.max()
 
 
 # --------------------------------------------------------------------------- cast shadows
@@ -375,3 +413,65 @@ def test_reflected_inverts_the_manifest_radiometry():
     pixel = np.array([[0.2, 0.4, 0.6]])
     r = lumitexels.reflected(pixel, 2.0, np.array([1.0, 2.0, 4.0]), np.array([0.25]))
     np.testing.assert_allclose(r, [[0.4, 0.4, 0.3]])
+
+
+def test_worker_processes_give_the_identical_table(tmp_path, monkeypatch):
+    """Sampling in a 2-process spawn pool (forced on a small capture) changes no bit and no order."""
+    from pipeline.synth import SynthConfig, write_capture
+
+    config = SynthConfig(shape="two_spheres", shots=6, heldout=0, width=64, height=64, noise=0.0,
+                         supersampling=1, truth_points=1000)
+    manifest = write_capture(tmp_path / "capture", config)
+    serial = assemble(manifest, tmp_path / "serial", lumitexels.Config(density=0.5, workers=1))
+    monkeypatch.setattr(lumitexels, "PARALLEL_MIN_WORK", 0)
+    assert lumitexels.worker_count(lumitexels.Config(workers=2), 10, 6) == 2
+    pooled = assemble(manifest, tmp_path / "pooled", lumitexels.Config(density=0.5, workers=2, chunk=777))
+    assert pooled[0] == serial[0]  # figures, rejection counts included
+    assert set(pooled[1]) == set(serial[1])
+    for name, array in serial[1].items():
+        assert np.array_equal(np.asarray(pooled[1][name]), np.asarray(array)), name
+    assert not list((tmp_path / "pooled").rglob(".samples"))  # spill (inputs, per-shot files) removed
+
+
+def test_worker_count_keeps_small_jobs_in_process():
+    assert lumitexels.worker_count(lumitexels.Config(workers=4), 1000, 24) == 1
+    big = lumitexels.PARALLEL_MIN_WORK
+    assert lumitexels.worker_count(lumitexels.Config(workers=4), big, 3) == 3  # capped by the shots
+    assert lumitexels.worker_count(lumitexels.Config(workers=1), big, 24) == 1
+
+
+def test_assemble_samples_sorts_by_lumitexel_then_shot_across_blocks(tmp_path, monkeypatch):
+    """The block-wise merge equals a stable sort of all shots' samples by lumitexel, whatever the block."""
+    import shutil
+
+    rng = np.random.default_rng(3)
+    count, shot_ids = 500, [4, 0, 7]
+    spill = tmp_path / "spill"
+    spill.mkdir()
+    shot_files, rows = [], []
+    for k, shot_id in enumerate(shot_ids):
+        lumitexel = np.sort(rng.choice(count, size=int(rng.integers(0, 400)), replace=False)).astype(np.int64)
+        data = {"lumitexel": lumitexel, "u": rng.random((len(lumitexel), 3), dtype=np.float32),
+                "v": rng.random((len(lumitexel), 3), dtype=np.float32),
+                "r": rng.random((len(lumitexel), 3), dtype=np.float32),
+                "censored": rng.integers(0, 2, (len(lumitexel), 1)).astype(np.uint8)}
+        shot_files.append({name: lumitexels._save(spill, f"s{k}_{name}", a) for name, a in data.items()})
+        rows.append((lumitexel, np.full(len(lumitexel), k), data))
+    lumitexel = np.concatenate([r[0] for r in rows])
+    order = np.lexsort((np.concatenate([r[1] for r in rows]), lumitexel))  # by lumitexel, then shot order
+    for block in (1, 7, 10_000):
+        monkeypatch.setattr(lumitexels, "SAMPLE_BLOCK", block)
+        out = tmp_path / f"out{block}"
+        out.mkdir()
+        copy = tmp_path / f"spill{block}"
+        shutil.copytree(spill, copy)  # assemble_samples removes its spill folder
+        files = [{name: copy / path.name for name, path in f.items()} for f in shot_files]
+        paths, counts = lumitexels.assemble_samples(out, copy, count, files, shot_ids)
+        assert np.array_equal(counts, np.bincount(lumitexel, minlength=count))
+        assert np.array_equal(np.load(paths["offsets"]), np.concatenate([[0], np.cumsum(counts)]))
+        for name in ("u", "v", "r", "censored"):
+            expected = np.concatenate([r[2][name] for r in rows])[order]
+            assert np.array_equal(np.load(paths[name]).reshape(expected.shape[0], -1), expected.reshape(len(order), -1))
+        shots = np.concatenate([np.full(len(r[0]), shot_ids[k]) for k, r in enumerate(rows)])[order]
+        assert np.array_equal(np.load(paths["shot"]), shots.astype(np.int16))
+        assert not copy.exists()

@@ -169,6 +169,25 @@ def _censored_target(vals, r0, r1, r2):
     return max(r0, vals[0, 0]), max(r1, vals[0, 1]), max(r2, vals[0, 2]), keep
 
 
+@njit(cache=True, fastmath=False)
+def ridge_nnls(ata, atb, m, ridge, target, x, passive, z, w, a, b):
+    """NNLS with a ridge pulling the weights towards ``target``, on normal equations (in place).
+
+    The ridge is ``ridge`` times the mean diagonal of ``ata``: relative to the lumitexel's own
+    normal matrix, so it means the same for bright and dark texels. A few samples cannot pin m
+    weights; without it a basis BRDF that is ~0 at every sampled direction gets an unbounded
+    weight, which then explodes under new lights and views. ``ata``/``atb`` are modified.
+    """
+    reg = 0.0
+    for j in range(m):
+        reg += ata[j, j]
+    reg *= ridge / m
+    for j in range(m):
+        ata[j, j] += reg
+        atb[j] += reg * target[j]
+    nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, out, sse):
     """NNLS weights ``out`` (n_sel, B) and plain SSEs ``sse`` (n_sel, 2): [:, 0] with the NNLS
@@ -187,6 +206,8 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
         x, z, w, b = np.zeros(bmax), np.zeros(bmax), np.zeros(bmax), np.zeros(bmax)
         a = np.zeros((bmax, bmax))
         passive = np.zeros(bmax, np.bool_)
+        own = np.zeros(bmax)  # ridge target: weight 1 on slot 0, the cluster BRDF
+        own[0] = 1.0
         for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
             lum = sel[li]
             k = cluster[li]
@@ -237,21 +258,10 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
                             gram[j, i] += g
                             if i != j:
                                 gram[i, j] += g
-            # Ridge towards the cluster BRDF (weight 1 on slot 0), scaled to the lumitexel's own
-            # normal matrix: a few samples cannot pin m weights, and without it a basis BRDF
-            # that is ~0 at every sampled direction gets an unbounded weight which then
-            # explodes under new lights and views.
             if used == 0:  # only censored samples, all over-predicted: the cluster's own BRDF
                 out[li, 0] = 1.0
                 continue
-            reg = 0.0
-            for j in range(m):
-                reg += ata[j, j]
-            reg *= ridge / m
-            for j in range(m):
-                ata[j, j] += reg
-            atb[0] += reg
-            nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+            ridge_nnls(ata, atb, m, ridge, own, x, passive, z, w, a, b)  # towards the cluster BRDF
             e = rr
             for j in range(m):
                 out[li, j] = x[j]
@@ -308,6 +318,8 @@ def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights
         x, z, w, b = np.zeros(bmax), np.zeros(bmax), np.zeros(bmax), np.zeros(bmax)
         a = np.zeros((bmax, bmax))
         passive = np.zeros(bmax, np.bool_)
+        own = np.zeros(bmax)  # ridge target: weight 1 on slot 0, the cluster BRDF
+        own[0] = 1.0
         for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
             k = cluster[li]
             m = nbasis[k]
@@ -324,19 +336,15 @@ def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights
                     atb[j] += wq * atb_all[other, j]
                     for i in range(m):
                         ata[j, i] += wq * ata_all[other, j, i]
-            reg = 0.0
+            measured = 0.0
             for j in range(m):
-                reg += ata[j, j]
+                measured += ata[j, j]
             for j in range(bmax):
                 out[li, j] = 0.0
-            if reg <= 0.0:
+            if measured <= 0.0:
                 out[li, 0] = 1.0  # nothing measured here or around: the cluster's own BRDF
                 continue
-            reg *= ridge / m
-            for j in range(m):
-                ata[j, j] += reg
-            atb[0] += reg
-            nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+            ridge_nnls(ata, atb, m, ridge, own, x, passive, z, w, a, b)
             for j in range(m):
                 out[li, j] = x[j]
 
@@ -623,23 +631,19 @@ def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, out):
         passive = np.zeros(bmax, np.bool_)
         for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
             m = nbasis[cluster[li]]
-            reg = 0.0
+            measured = 0.0
             for j in range(m):
                 atb[j] = atb_all[li, j]
-                reg += ata_all[li, j, j]
+                measured += ata_all[li, j, j]
                 for i in range(m):
                     ata[j, i] = ata_all[li, j, i]
             for j in range(bmax):
                 out[li, j] = 0.0
-            if reg <= 0.0:
+            if measured <= 0.0:
                 for j in range(m):
                     out[li, j] = prior[li, j]
                 continue
-            reg *= ridge / m
-            for j in range(m):
-                ata[j, j] += reg
-                atb[j] += reg * prior[li, j]
-            nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+            ridge_nnls(ata, atb, m, ridge, prior[li], x, passive, z, w, a, b)
             for j in range(m):
                 out[li, j] = x[j]
 

@@ -9,6 +9,7 @@ that fails a check stops the stage with every reason; nothing is written.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,49 +24,52 @@ from ..runner import StageError
 NAME = "poses"
 VERSION = 1
 
+# Defaults live with the algorithm (pipeline/acquisition/poses.py); the Config documents them.
+_OPTIONS, _LIMITS = refine.RefineOptions(), refine.Limits()
+
 
 @dataclass(frozen=True)
 class Config:
     enabled: bool = False
     """Refine poses even when the manifest does not ask for it (``"refine_poses": true``)."""
 
-    refine_focal: bool = False
+    refine_focal: bool = _OPTIONS.refine_focal
     """Also refine each camera's focal length (fx and fy by one factor; principal point fixed)."""
 
-    max_features: int = 4000
+    max_features: int = _OPTIONS.max_features
     """SIFT features per image."""
 
-    ratio: float = 0.8
+    ratio: float = _OPTIONS.ratio
     """Lowe's ratio test threshold for descriptor matches."""
 
-    min_pair_matches: int = 15
+    min_pair_matches: int = _OPTIONS.min_pair_matches
     """A pair of shots needs this many verified matches to contribute."""
 
-    ransac_px: float = 2.0
+    ransac_px: float = _OPTIONS.ransac_px
     """Essential-matrix RANSAC inlier threshold (pixels)."""
 
-    triangulation_gate_px: float = 20.0
+    triangulation_gate_px: float = _OPTIONS.triangulation_gate_px
     """Tracks reprojecting worse than this with the initial poses are dropped (pixels)."""
 
-    outlier_px: float = 1.0
+    outlier_px: float = _OPTIONS.outlier_px
     """Observations worse than this after the first bundle adjustment are dropped (pixels)."""
 
-    max_reprojection_px: float = 1.0
+    max_reprojection_px: float = _LIMITS.max_reprojection_px
     """Refuse a refinement whose RMS reprojection error stays above this (pixels)."""
 
-    min_observations: int = 30
+    min_observations: int = _LIMITS.min_observations
     """Refuse when a shot keeps fewer feature observations than this."""
 
-    max_surface_px: float = 1.0
+    max_surface_px: float = _LIMITS.max_surface_px
     """Refuse when the refined points lie further than this off the mesh (RMS, in pixel footprints)."""
 
-    max_scale_change: float = 0.01
+    max_scale_change: float = _LIMITS.max_scale_change
     """Refuse when the refined rig is scaled by more than this against the initial one."""
 
-    max_rotation_change_deg: float = 3.0
+    max_rotation_change_deg: float = _LIMITS.max_rotation_change_deg
     """Refuse when a camera turns by more than this (the initial poses are meant to be close)."""
 
-    max_centre_change_fraction: float = 0.05
+    max_centre_change_fraction: float = _LIMITS.max_centre_change_fraction
     """Refuse when a camera moves by more than this fraction of its distance to the object."""
 
 
@@ -81,16 +85,17 @@ def applies(ctx, config: Config) -> bool:
     return config.enabled or _manifest_asks(ctx)
 
 
+def _subset(cls, config: Config):
+    """``cls`` (RefineOptions or Limits) from the Config fields of the same names."""
+    return cls(**{f.name: getattr(config, f.name) for f in dataclasses.fields(cls) if hasattr(config, f.name)})
+
+
 def _options(config: Config) -> refine.RefineOptions:
-    return refine.RefineOptions(max_features=config.max_features, ratio=config.ratio,
-                                min_pair_matches=config.min_pair_matches, ransac_px=config.ransac_px,
-                                triangulation_gate_px=config.triangulation_gate_px, outlier_px=config.outlier_px,
-                                refine_focal=config.refine_focal)
+    return _subset(refine.RefineOptions, config)
 
 
 def _limits(config: Config) -> refine.Limits:
-    return refine.Limits(config.max_reprojection_px, config.min_observations, config.max_surface_px,
-                         config.max_scale_change, config.max_rotation_change_deg, config.max_centre_change_fraction)
+    return _subset(refine.Limits, config)
 
 
 def _author(ctx, shot, world_to_camera: np.ndarray, focal, refine_focal: bool) -> None:

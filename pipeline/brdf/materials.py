@@ -33,6 +33,7 @@ from . import clustering as cl
 from . import fitting as ft
 from . import lafortune as lf
 from . import projection as pj
+from . import surface_projection as sp
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,32 @@ class MaterialFitConfig:
     """Ridge of the projection (eq. 7) towards the cluster's own BRDF, relative to each
     lumitexel's normal matrix: keeps weights bounded where a few samples cannot pin them
     (0 = plain NNLS, the seed's)."""
+    projection: str = "auto"
+    """How eq. 7 is regularised: "auto" (surface when lumitexels have fewer than
+    ``surface_below_samples`` samples on average, else texture), "surface" (:mod:`surface_projection`: clusters of one material
+    share a basis of diffuse channels and lobe widths, lobe weights pooled over the surface
+    with a Gaussian of ``surface_sigma``, lobe peak fixed per cluster with ``fixed_peak``;
+    needs surface positions) or "texture" (the seed's per-cluster bases of :mod:`projection`,
+    pooled in texture space over ``projection_radius``, then PFA)."""
+    surface_below_samples: float = 16.0
+    """projection="auto": sparse sampling (fewer samples per lumitexel than this, on average)
+    takes the surface projection; dense sampling (a light stage: every texel sees most
+    highlights) takes the texture projection and PFA, which then fit each texel better."""
+    surface_sigma: float = 0.02
+    """Surface pooling width, as a fraction of the diagonal of the object's bounding box."""
+    surface_ridge: float = 1.0
+    """Surface projection: ridge of each texel's own solve towards its neighbourhood's weights
+    (relative to its normal matrix; larger = smoother lobes)."""
+    surface_coarse_ridge: float = 0.01
+    """Surface projection: ridge of the pooled (voxel) solves towards the clusters' own BRDFs,
+    relative to the pooled normal matrix, whose diagonal the diffuse bases dominate, so it also
+    pulls the lobe widths towards the cluster's where highlights were seen (blob relighting
+    0.125 at 0.01, 0.128 at 1e-4)."""
+    fixed_peak: bool = True
+    """Surface projection: every texel keeps its cluster's lobe peak (c^N); its samples choose
+    the lobe width. Off for materials whose specular strength varies within a cluster."""
+    lobe_width_delta: float = 0.25
+    """Surface projection: the lobe bases span the group's exponents times 1 -/+ this."""
     projection_coarse_radius: int = 0
     """Two-scale projection (:func:`projection.project_multiscale`): weights first from the
     same-cluster lumitexels of a wide texture-space window (two box filters of this half-width),
@@ -125,6 +152,8 @@ class MaterialFit:
     """Seconds per step."""
     single_params: np.ndarray | None = None
     """(3, P) float32 the average BRDF."""
+    projection: str = "texture"
+    """The projection used ("surface" or "texture", see ``MaterialFitConfig.projection``)."""
 
     def to_dict(self) -> dict:
         """JSON-friendly summary (figures, timings, cluster BRDFs; no per-lumitexel arrays)."""
@@ -290,6 +319,60 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
     timings["refit"] = time.perf_counter() - t
 
+    mode = cfg.projection
+    if mode == "auto":
+        mode = "surface" if len(counts) and counts.mean() < cfg.surface_below_samples else "texture"
+    surface = mode == "surface" and position is not None
+    if surface:
+        basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_on_surface(
+            params, cluster, offsets, u, v, r, position, n_samples, cfg, report, timings)
+    elif mode in ("surface", "texture"):
+        basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_in_texture(
+            params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings)
+    else:
+        raise ValueError(f'projection must be "auto", "surface" or "texture", got {cfg.projection!r}')
+
+    t = time.perf_counter()
+    single = _pad_lobes(clus.single, lobes)
+    ones = np.ones((n_lum, 1), np.float32)
+    rms_single, _ = _rms(single[None, None], ones, np.zeros(n_lum, np.int32), offsets, u, v, r, n_samples)
+    timings["rms"] = time.perf_counter() - t
+    timings["total"] = sum(timings.values())
+    if fill is not None and len(fill[0]):  # unmeasured texels: the nearest measured one's BRDF
+        weights[fill[0]] = weights[fill[1]]
+    report("done", 1.0)
+    return MaterialFit(
+        cluster=cluster, basis_params=basis.astype(np.float32), weights=weights,
+        basis_count=nbasis.astype(np.int32), cluster_params=params.astype(np.float32),
+        lobe_count=int(lobes), rms_single=rms_single, rms_clusters=rms_clusters,
+        rms_projected=rms_proj, rms_pfa=rms_pfa,
+        rms_by_cluster_count=[(int(c), float(x)) for c, x in clus.history],
+        timings=timings, single_params=single.astype(np.float32),
+        projection="surface" if surface else "texture")
+
+
+def _project_on_surface(params, cluster, offsets, u, v, r, position, n_samples, cfg, report, timings):
+    """Eq. 7 with group bases and surface pooling (:mod:`surface_projection`); no PFA (the
+    group bases span diffuse colour and lobe width by construction)."""
+    t = time.perf_counter()
+    report("project", 0.0)
+    position = np.asarray(position, dtype=np.float64)
+    diagonal = float(np.linalg.norm(position.max(axis=0) - position.min(axis=0))) if len(position) else 1.0
+    group = sp.material_groups(params)
+    basis, nbasis, prior = sp.group_bases(params, group, cfg.lobe_width_delta)
+    weights, sse = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+                                      cfg.surface_sigma * max(diagonal, 1e-12), cfg.intensity_weight,
+                                      cfg.surface_coarse_ridge, cfg.surface_ridge, cfg.fixed_peak)
+    rms_proj = ft.rms_of(sse.sum(), n_samples)
+    ones = np.ones((len(cluster), 1), np.float32)
+    rms_clusters, _ = _rms(params[:, None], ones, cluster, offsets, u, v, r, n_samples)
+    timings["project"] = time.perf_counter() - t
+    timings["pfa"] = 0.0
+    return basis, nbasis, weights, rms_clusters, rms_proj, rms_proj
+
+
+def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings):
+    """Eq. 7 on per-cluster bases pooled in texture space (:mod:`projection`), then PFA (eq. 8)."""
     t = time.perf_counter()
     report("project", 0.0)
     basis, nbasis = pj.build_bases(params, cluster, texel, cfg.basis_size, cfg.variant_delta)
@@ -336,20 +419,4 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         weights[take] = new_weights[take]
         rms_pfa = ft.rms_of(np.where(take, sse_new, sse_proj).sum(), n_samples)
     timings["pfa"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    single = _pad_lobes(clus.single, lobes)
-    ones = np.ones((n_lum, 1), np.float32)
-    rms_single, _ = _rms(single[None, None], ones, np.zeros(n_lum, np.int32), offsets, u, v, r, n_samples)
-    timings["rms"] = time.perf_counter() - t
-    timings["total"] = sum(timings.values())
-    if fill is not None and len(fill[0]):  # unmeasured texels: the nearest measured one's BRDF
-        weights[fill[0]] = weights[fill[1]]
-    report("done", 1.0)
-    return MaterialFit(
-        cluster=cluster, basis_params=basis.astype(np.float32), weights=weights,
-        basis_count=nbasis.astype(np.int32), cluster_params=params.astype(np.float32),
-        lobe_count=int(lobes), rms_single=rms_single, rms_clusters=rms_clusters,
-        rms_projected=rms_proj, rms_pfa=rms_pfa,
-        rms_by_cluster_count=[(int(c), float(x)) for c, x in clus.history],
-        timings=timings, single_params=single.astype(np.float32))
+    return basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa

@@ -86,6 +86,7 @@ def run(ctx, config: MaterialFitConfig) -> dict:
         "rms_clusters": float(fit.rms_clusters),
         "rms_projected": float(fit.rms_projected),
         "rms_pfa": float(fit.rms_pfa),
+        "projection": fit.projection,
     }
     usdio.set_figures(prim, figures)
     report = {**fit.to_dict(), **figures, "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}

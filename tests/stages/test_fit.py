@@ -58,19 +58,26 @@ def _truth_figures(folder, truth):
     return purity, albedo_error, n_clusters
 
 
-@pytest.mark.parametrize("materials", [3, None], ids=["materials3", "automatic"])
-def test_blob_materials_separated_and_albedo_recovered(blob_folder, blob_truth, materials, capsys):
-    result = run_stage(blob_folder, "fit", MaterialFitConfig(materials=materials), force=True)
+@pytest.mark.parametrize("materials,projection", [(3, "texture"), (None, "texture"), (3, "surface")],
+                         ids=["materials3", "automatic", "materials3-surface"])
+def test_blob_materials_separated_and_albedo_recovered(blob_folder, blob_truth, materials, projection, capsys):
+    config = MaterialFitConfig(materials=materials, projection=projection)
+    result = run_stage(blob_folder, "fit", config, force=True)
     purity, albedo_error, clusters = _truth_figures(blob_folder, blob_truth)
     with capsys.disabled():
-        print(f"\nblob fit ({'|M|=3' if materials else 'automatic |M|'}): {clusters} clusters, "
+        print(f"\nblob fit ({'|M|=3' if materials else 'automatic |M|'}, {projection}): {clusters} clusters, "
               f"purity {[round(p, 4) for p in purity]}, median albedo error {albedo_error:.4f}, "
               f"1-RMS {result['figures']['rms_single']:.4g} C-RMS {result['figures']['rms_clusters']:.4g} "
               f"P-RMS {result['figures']['rms_projected']:.4g} F-RMS {result['figures']['rms_pfa']:.4g}")
     assert min(purity) >= 0.95
     assert albedo_error <= 0.05
     figures = result["figures"]
-    assert figures["rms_single"] > figures["rms_clusters"] > figures["rms_projected"] >= figures["rms_pfa"]
+    assert figures["projection"] == projection
+    if projection == "texture":  # the seed's Table 1 order: projection and PFA fit the texels better
+        assert figures["rms_single"] > figures["rms_clusters"] > figures["rms_projected"] >= figures["rms_pfa"]
+    else:  # pooled lobes and the fixed peak trade training error for held-out relighting
+        assert figures["rms_single"] > 5 * figures["rms_projected"]
+        assert figures["rms_projected"] < 1.2 * figures["rms_clusters"]
     if materials:
         assert clusters == 2 * materials - 1
 

@@ -1,0 +1,96 @@
+import numpy as np
+
+from pipeline.brdf import lafortune as lf
+from pipeline.brdf import surface_projection as sp
+from pipeline.brdf import synthetic as sy
+
+RED = sy.MATERIAL_LIBRARY["red plastic"]
+GOLD = sy.MATERIAL_LIBRARY["gold"]
+BLUE = sy.MATERIAL_LIBRARY["blue matte"]
+
+
+def _with_exponent(params, n):
+    """The same material with exponent ``n`` at the same lobe peak c^N."""
+    p = np.array(params, dtype=np.float64)
+    c = np.abs(p[:, 2]) ** (p[:, 3] / n)
+    p[:, 1], p[:, 2], p[:, 3] = np.sign(p[:, 1]) * c, c, n
+    return p
+
+
+def test_material_groups_join_exponent_variants_only():
+    clusters = np.stack([RED, _with_exponent(GOLD, 70.0), BLUE, _with_exponent(RED, 30.0), GOLD])
+    group = sp.material_groups(clusters)
+    assert group[0] == group[3] and group[1] == group[4]
+    assert len({group[0], group[1], group[2]}) == 3
+
+
+def test_group_bases_prior_reproduces_each_cluster():
+    clusters = np.stack([_with_exponent(GOLD, 70.0), GOLD])
+    group = np.array([0, 0])
+    basis, nbasis, prior = sp.group_bases(clusters, group)
+    assert basis.shape == (2, 6, 3, 4) and np.all(nbasis == 6)
+    np.testing.assert_array_equal(basis[0], basis[1])  # one basis per group
+    rng = np.random.default_rng(0)
+    u = sy._hemisphere(rng, 2000)
+    v = sy._around(rng, u * [-1.0, -1.0, 1.0], 0.05)  # near the mirror: where the lobe matters
+    for k in range(2):
+        f_basis = sum(prior[k, j] * lf.evaluate(basis[k, j], u, v) for j in range(6))
+        f_true = lf.evaluate(clusters[k], u, v)
+        np.testing.assert_allclose(prior[k, 3:].sum(), 1.0)  # the lobe peak is the cluster's
+        assert np.median(np.abs(f_basis - f_true) / f_true) < 0.05
+
+
+def _plane_capture(seed=0, size=30, seen=10):
+    """Lumitexels on a plane; only the columns < ``seen`` have samples near their mirror lobe.
+
+    The truth has N = 50 everywhere and a per-texel random albedo; the cluster BRDF says N = 41.
+    """
+    rng = np.random.default_rng(seed)
+    col, row = np.meshgrid(np.arange(size), np.arange(size))
+    texel = np.stack([col.ravel(), row.ravel()], axis=1).astype(np.int32)
+    position = np.concatenate([texel * 1e-3, np.zeros((len(texel), 1))], axis=1)
+    truth = np.repeat(_with_exponent(RED, 50.0)[None], len(texel), axis=0)
+    truth[:, :, 0] *= rng.uniform(0.8, 1.2, (len(texel), 1))
+    counts = np.full(len(texel), 8)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    u = sy._hemisphere(rng, offsets[-1])
+    v = sy._hemisphere(rng, offsets[-1])
+    lum = np.repeat(np.arange(len(texel)), counts)
+    mirror = u * [-1.0, -1.0, 1.0]
+    highlight = (texel[lum, 0] < seen) & (rng.random(len(u)) < 0.5)
+    v[highlight] = sy._around(rng, mirror[highlight], 0.1)
+    far = ~highlight & ((v * mirror).sum(axis=1) > np.cos(np.radians(30)))  # no lobe elsewhere
+    v[far] = v[far] * [-1.0, -1.0, 1.0]
+    u, v = u.astype(np.float32), v.astype(np.float32)
+    r = sy.render_lumitexels(truth, offsets, u, v)
+    return texel, position, truth, offsets, u, v, r
+
+
+def test_surface_pooling_carries_the_lobe_width_to_texels_that_never_saw_it():
+    texel, position, truth, offsets, u, v, r = _plane_capture()
+    clusters = RED[None]  # N = 41: wrong for this surface
+    group = sp.material_groups(clusters)
+    basis, nbasis, prior = sp.group_bases(clusters, group)
+    cluster = np.zeros(len(texel), np.int32)
+    # a small voxel ridge: the default's pull towards the cluster BRDF would hide the mechanism
+    weights, sse = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+                                      sigma=0.01, ridge=1e-4)
+    assert weights.shape == (len(texel), 6) and np.all(weights >= 0) and sse.shape == (len(texel),)
+    np.testing.assert_allclose(weights[:, 3:].sum(axis=1), 1.0, rtol=1e-5)  # fixed peak
+    # the lobe 8 degrees off the mirror direction, at texels whose samples never came near it
+    rng = np.random.default_rng(5)
+    unseen = np.flatnonzero(texel[:, 0] >= 20)
+    du = sy._hemisphere(rng, len(unseen), min_cos=0.5)
+    axis = du * [-1.0, -1.0, 1.0]
+    perp = np.cross(axis, [0.0, 0.0, 1.0])
+    perp /= np.linalg.norm(perp, axis=1, keepdims=True)
+    dv = np.cos(np.radians(8)) * axis + np.sin(np.radians(8)) * perp
+    f_true = lf.evaluate(truth[unseen], du, dv)
+    f_fit = sum(weights[unseen, j, None] * lf.evaluate(basis[0, j], du, dv) for j in range(6))
+    f_prior = lf.evaluate(RED, du, dv)
+    error_fit = np.median(np.abs(f_fit - f_true) / f_true)
+    error_prior = np.median(np.abs(f_prior - f_true) / f_true)
+    assert error_fit < 0.5 * error_prior, (error_fit, error_prior)
+    # diffuse colour stays per texel (not pooled): recovered albedo within a few percent
+    rho_fit = weights[:, :3] * basis[0, [0, 1, 2], [0, 1, 2], 0]
+    assert np.median(np.abs(rho_fit / truth[:, :, 0] - 1.0)) < 0.03

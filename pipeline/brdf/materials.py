@@ -326,11 +326,14 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     if surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_on_surface(
             params, cluster, offsets, u, v, r, position, n_samples, cfg, report, timings)
-    elif mode in ("surface", "texture"):
+        # a safeguard, not a tuning: group bases that cannot represent the clusters (the pooled
+        # fit far worse than the cluster BRDFs themselves) fall back to the seed's projection
+        surface = not rms_proj > 2.0 * rms_clusters
+    if mode not in ("surface", "texture"):
+        raise ValueError(f'projection must be "auto", "surface" or "texture", got {cfg.projection!r}')
+    if not surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_in_texture(
             params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings)
-    else:
-        raise ValueError(f'projection must be "auto", "surface" or "texture", got {cfg.projection!r}')
 
     t = time.perf_counter()
     single = _pad_lobes(clus.single, lobes)

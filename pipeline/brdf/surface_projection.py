@@ -108,7 +108,8 @@ def group_bases(cluster_params, group, delta: float = 0.25):
     Returns
     -------
     basis : (C, 6, 3, P) float64: rho_d of the group in channel 0, 1, 2 alone (no lobe), then
-        the group's lobes (each lobe's mean ``c_xy / c_z`` and peak) at three exponents.
+        the group's lobes (each lobe's mean shape ``(c_xy, c_z) / max(|c_xy|, |c_z|)`` and peak) at
+        three exponents.
     nbasis : (C,) int64, all 6.
     prior : (C, 6) float64, weights that reproduce each cluster's BRDF approximately in its
         basis (its rho_d per channel; its exponent interpolated between the two nearest lobe
@@ -124,8 +125,10 @@ def group_bases(cluster_params, group, delta: float = 0.25):
         members = np.flatnonzero(group == g)
         rho_g = rho_d[members].mean(axis=0)
         log_n = np.log(np.maximum(n[members], 1e-6))  # (m, K, 3)
-        log_peak = (n[members] * np.log(np.maximum(np.abs(cz[members]), 1e-12))).mean(axis=0)  # (K, 3)
-        ratio = (cxy[members] / np.where(np.abs(cz[members]) > 1e-12, cz[members], 1.0)).mean(axis=0)
+        # a lobe's largest value is about max(|cxy|, |cz|)^N; its shape is (cxy, cz) / that base
+        base = np.maximum(np.maximum(np.abs(cxy[members]), np.abs(cz[members])), 1e-12)  # (m, K, 3)
+        log_peak = (n[members] * np.log(base)).mean(axis=0)  # (K, 3)
+        shape_xy, shape_z = (cxy[members] / base).mean(axis=0), (cz[members] / base).mean(axis=0)
         widths = np.linspace(log_n.min(axis=(0, 2)) + np.log(1 - delta),
                              log_n.max(axis=(0, 2)) + np.log(1 + delta), LOBE_WIDTHS)  # (W, K)
         for k in members:
@@ -134,8 +137,9 @@ def group_bases(cluster_params, group, delta: float = 0.25):
                 prior[k, c] = rho_d[k, c] / rho_g[c] if rho_g[c] > 0 else 0.0
             for j in range(LOBE_WIDTHS):
                 exponent = np.exp(widths[j])[:, None] * np.ones((1, 3))  # (K, 3)
-                lobe_cz = np.exp(log_peak / exponent)
-                basis[k, DIFFUSE_BASES + j] = lf.join_params(np.zeros(3), ratio * lobe_cz, lobe_cz, exponent)
+                lobe_base = np.exp(log_peak / exponent)
+                basis[k, DIFFUSE_BASES + j] = lf.join_params(np.zeros(3), shape_xy * lobe_base,
+                                                             shape_z * lobe_base, exponent)
             own = np.log(np.maximum(n[k], 1e-6)).mean()
             grid = widths.mean(axis=1)
             j = int(np.clip(np.searchsorted(grid, own), 1, LOBE_WIDTHS - 1))

@@ -102,10 +102,17 @@ def upper_bounds(lobes: int) -> np.ndarray:
     return np.tile(np.array(row, dtype=np.float64), (3, 1))
 
 
+def lobe_base(params: np.ndarray) -> np.ndarray:
+    """``max(|Cxy|, Cz)`` per lobe, shape ``(..., 3, K)``: the lobe's largest value over
+    directions is about ``lobe_base^N`` (exactly, in the mirror direction, for Cxy = -Cz)."""
+    params = np.asarray(params, dtype=np.float64)
+    return np.maximum(np.abs(params[..., 1::3]), params[..., 2::3])
+
+
 def lobe_energy(params: np.ndarray) -> np.ndarray:
     """Approximate lobe energy ``max(|Cxy|, Cz)^N 2 pi / (N + 2)``, shape ``(..., 3, K)``."""
     params = np.asarray(params, dtype=np.float64)
-    c = np.maximum(np.abs(params[..., 1::3]), params[..., 2::3])
+    c = lobe_base(params)
     n = params[..., 3::3]
     with np.errstate(over="ignore", divide="ignore"):
         log_e = n * np.log(np.maximum(c, 1e-300)) + np.log(2.0 * np.pi / (n + 2.0))

@@ -322,6 +322,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     mode = cfg.projection
     if mode == "auto":
         mode = "surface" if len(counts) and counts.mean() < cfg.surface_below_samples else "texture"
+    if mode not in ("surface", "texture"):
+        raise ValueError(f'projection must be "auto", "surface" or "texture", got {cfg.projection!r}')
     surface = mode == "surface" and position is not None
     if surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_on_surface(
@@ -329,8 +331,6 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         # a safeguard, not a tuning: group bases that cannot represent the clusters (the pooled
         # fit far worse than the cluster BRDFs themselves) fall back to the seed's projection
         surface = not rms_proj > 2.0 * rms_clusters
-    if mode not in ("surface", "texture"):
-        raise ValueError(f'projection must be "auto", "surface" or "texture", got {cfg.projection!r}')
     if not surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_in_texture(
             params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings)

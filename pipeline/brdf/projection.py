@@ -173,16 +173,16 @@ def _censored_target(vals, r0, r1, r2):
 def ridge_nnls(ata, atb, m, ridge, target, x, passive, z, w, a, b):
     """NNLS with a ridge pulling the weights towards ``target``, on normal equations (in place).
 
-    The ridge is ``ridge`` times the mean diagonal of ``ata``: relative to the lumitexel's own
-    normal matrix, so it means the same for bright and dark texels. A few samples cannot pin m
-    weights; without it a basis BRDF that is ~0 at every sampled direction gets an unbounded
-    weight, which then explodes under new lights and views. ``ata``/``atb`` are modified.
+    The ridge of weight j is ``ridge[j]`` times the mean diagonal of ``ata``: relative to the
+    lumitexel's own normal matrix, so it means the same for bright and dark texels. A few samples
+    cannot pin m weights; without it a basis BRDF that is ~0 at every sampled direction gets an
+    unbounded weight, which then explodes under new lights and views. ``ata``/``atb`` are modified.
     """
-    reg = 0.0
+    trace = 0.0
     for j in range(m):
-        reg += ata[j, j]
-    reg *= ridge / m
+        trace += ata[j, j]
     for j in range(m):
+        reg = trace * (ridge[j] / m)
         ata[j, j] += reg
         atb[j] += reg * target[j]
     nnls_normal(ata, atb, m, x, passive, z, w, a, b)
@@ -208,6 +208,7 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
         passive = np.zeros(bmax, np.bool_)
         own = np.zeros(bmax)  # ridge target: weight 1 on slot 0, the cluster BRDF
         own[0] = 1.0
+        ridges = np.full(bmax, ridge)
         for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
             lum = sel[li]
             k = cluster[li]
@@ -261,7 +262,7 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
             if used == 0:  # only censored samples, all over-predicted: the cluster's own BRDF
                 out[li, 0] = 1.0
                 continue
-            ridge_nnls(ata, atb, m, ridge, own, x, passive, z, w, a, b)  # towards the cluster BRDF
+            ridge_nnls(ata, atb, m, ridges, own, x, passive, z, w, a, b)  # towards the cluster BRDF
             e = rr
             for j in range(m):
                 out[li, j] = x[j]
@@ -320,6 +321,7 @@ def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights
         passive = np.zeros(bmax, np.bool_)
         own = np.zeros(bmax)  # ridge target: weight 1 on slot 0, the cluster BRDF
         own[0] = 1.0
+        ridges = np.full(bmax, ridge)
         for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
             k = cluster[li]
             m = nbasis[k]
@@ -344,7 +346,7 @@ def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights
             if measured <= 0.0:
                 out[li, 0] = 1.0  # nothing measured here or around: the cluster's own BRDF
                 continue
-            ridge_nnls(ata, atb, m, ridge, own, x, passive, z, w, a, b)
+            ridge_nnls(ata, atb, m, ridges, own, x, passive, z, w, a, b)
             for j in range(m):
                 out[li, j] = x[j]
 
@@ -587,6 +589,23 @@ def refine_basis(basis_k, offsets, u, v, r, members, iterations: int = 30,
 
 
 # --------------------------------------------------------------------------- wide pooling
+def stack_normal_equations(ata, atb):
+    """``(n, B, B)`` symmetric normal matrices and ``(n, B)`` right-hand sides as one ``(n, q)``
+    array (upper triangle, then right-hand side) that pools by plain sums or linear filters."""
+    iu, ju = np.triu_indices(ata.shape[-1])
+    return np.concatenate([ata[:, iu, ju], atb], axis=1)
+
+
+def unstack_normal_equations(stack):
+    """Inverse of :func:`stack_normal_equations`: ``(ata (n, B, B), atb (n, B))`` float64."""
+    b = int(round((np.sqrt(9 + 8 * stack.shape[1]) - 3) / 2))  # q = B (B + 1) / 2 + B
+    iu, ju = np.triu_indices(b)
+    a = np.zeros((len(stack), b, b))
+    a[:, iu, ju] = stack[:, :len(iu)]
+    a[:, ju, iu] = stack[:, :len(iu)]
+    return a, np.ascontiguousarray(stack[:, len(iu):])
+
+
 def _box_pool(values, cluster, texel, n_clusters, radius, passes=2):
     """Sum of ``values (L, q)`` over the same-cluster lumitexels in a texture-space window.
 
@@ -620,7 +639,8 @@ def _box_pool(values, cluster, texel, n_clusters, radius, passes=2):
 
 @njit(parallel=True, cache=True, fastmath=False)
 def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, out):
-    """NNLS per lumitexel with a ridge pulling its weights towards ``prior (L, B)``."""
+    """NNLS per lumitexel with a ridge pulling its weights towards ``prior (L, B)``; ``ridge (B,)``
+    per weight, relative (see :func:`ridge_nnls`)."""
     n_sel, bmax = atb_all.shape
     nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
     for blk in prange(nb):
@@ -687,29 +707,23 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
             prior[:, 0] = 1.0
         else:
             prior = np.ascontiguousarray(np.asarray(prior_weights, np.float64)[cluster])
-        iu, ju = np.triu_indices(bmax)  # the normal matrices are symmetric: pool the upper half
-        stack = np.concatenate([ata[:, iu, ju], atb], axis=1)
-
-        def unstack(pooled):
-            a = np.zeros((n_sel, bmax, bmax))
-            a[:, iu, ju] = pooled[:, :len(iu)]
-            a[:, ju, iu] = pooled[:, :len(iu)]
-            return a, np.ascontiguousarray(pooled[:, len(iu):])
+        stack = stack_normal_equations(ata, atb)
 
         if coarse_radius > 0:
-            ata_c, atb_c = unstack(_box_pool(stack, cluster, texel, n_c, coarse_radius))
+            ata_c, atb_c = unstack_normal_equations(_box_pool(stack, cluster, texel, n_c, coarse_radius))
             coarse = np.zeros((n_sel, bmax))
-            _prior_solve_kernel(ata_c, atb_c, cluster, nbasis, prior, float(ridge), coarse)
+            _prior_solve_kernel(ata_c, atb_c, cluster, nbasis, prior, np.full(bmax, float(ridge)), coarse)
             del ata_c, atb_c
             prior = coarse
             fr = fine_ridge
         else:
             fr = ridge
         if fine_radius > 0:
-            ata_f, atb_f = unstack(_box_pool(stack, cluster, texel, n_c, fine_radius, passes=1))
+            ata_f, atb_f = unstack_normal_equations(_box_pool(stack, cluster, texel, n_c, fine_radius, passes=1))
         else:
             ata_f, atb_f = ata, atb
         weights = np.zeros((n_sel, bmax))
-        _prior_solve_kernel(ata_f, atb_f, cluster, nbasis, np.ascontiguousarray(prior), float(fr), weights)
+        _prior_solve_kernel(ata_f, atb_f, cluster, nbasis, np.ascontiguousarray(prior), np.full(bmax, float(fr)),
+                            weights)
         _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse)
     return weights.astype(np.float32), sse

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sparse
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import fitting as ft
@@ -47,9 +48,9 @@ LOBE_WIDTHS = 3
 
 
 def _log_peak(params: np.ndarray) -> np.ndarray:
-    """``sum_lobes N log|c_z|`` per channel of ``params (..., 3, P)``: log of the lobe peak."""
-    _, cxy, cz, n = lf.split_params(params)
-    return (n * np.log(np.maximum(np.abs(cz), 1e-12))).sum(axis=-2)
+    """``N log lobe_base`` per channel and lobe, ``(..., K, 3)`` (the layout of
+    :func:`lafortune.split_params`): log of each lobe's peak value."""
+    return np.swapaxes(params[..., 3::3] * np.log(np.maximum(lf.lobe_base(params), 1e-12)), -1, -2)
 
 
 def material_groups(cluster_params, colour_tolerance: float = 0.15, brightness_tolerance: float = 0.5,
@@ -73,27 +74,13 @@ def material_groups(cluster_params, colour_tolerance: float = 0.15, brightness_t
     rho = np.maximum(cp[:, :, 0], 1e-9)
     brightness = np.log(rho.sum(axis=1))
     chroma = rho / rho.sum(axis=1, keepdims=True)
-    peak = _log_peak(cp).mean(axis=1)
-    n_c = len(cp)
-    parent = np.arange(n_c)
-
-    def root(i):
-        while parent[i] != i:
-            i = parent[i]
-        return i
-
-    for i in range(n_c):  # a handful of clusters: pairwise is fine
-        for j in range(i + 1, n_c):
-            if (np.abs(chroma[i] - chroma[j]).sum() < colour_tolerance
-                    and abs(brightness[i] - brightness[j]) < brightness_tolerance
-                    and abs(peak[i] - peak[j]) < peak_tolerance):
-                parent[root(j)] = root(i)
-    roots = np.array([root(i) for i in range(n_c)])
-    _, group = np.unique(roots, return_inverse=True)
-    first = {}
-    for g in group:  # renumber in order of first appearance
-        first.setdefault(int(g), len(first))
-    return np.array([first[int(g)] for g in group], dtype=np.int64)
+    peak = _log_peak(cp).sum(axis=-2).mean(axis=-1)  # lobes summed, channels averaged
+    # pairwise over a handful of clusters, then connected components
+    linked = ((np.abs(chroma[:, None] - chroma[None]).sum(axis=-1) < colour_tolerance)
+              & (np.abs(brightness[:, None] - brightness[None]) < brightness_tolerance)
+              & (np.abs(peak[:, None] - peak[None]) < peak_tolerance))
+    _, group = connected_components(sparse.csr_matrix(linked), directed=False)
+    return group.astype(np.int64)  # numbered in order of each group's first cluster
 
 
 def group_bases(cluster_params, group, delta: float = 0.25):
@@ -125,9 +112,9 @@ def group_bases(cluster_params, group, delta: float = 0.25):
         members = np.flatnonzero(group == g)
         rho_g = rho_d[members].mean(axis=0)
         log_n = np.log(np.maximum(n[members], 1e-6))  # (m, K, 3)
-        # a lobe's largest value is about max(|cxy|, |cz|)^N; its shape is (cxy, cz) / that base
-        base = np.maximum(np.maximum(np.abs(cxy[members]), np.abs(cz[members])), 1e-12)  # (m, K, 3)
-        log_peak = (n[members] * np.log(base)).mean(axis=0)  # (K, 3)
+        # a lobe's peak is lobe_base^N; its shape is (cxy, cz) / lobe_base
+        base = np.maximum(np.swapaxes(lf.lobe_base(cp[members]), -1, -2), 1e-12)  # (m, K, 3)
+        log_peak = _log_peak(cp[members]).mean(axis=0)  # (K, 3)
         shape_xy, shape_z = (cxy[members] / base).mean(axis=0), (cz[members] / base).mean(axis=0)
         widths = np.linspace(log_n.min(axis=(0, 2)) + np.log(1 - delta),
                              log_n.max(axis=(0, 2)) + np.log(1 + delta), LOBE_WIDTHS)  # (W, K)
@@ -147,14 +134,6 @@ def group_bases(cluster_params, group, delta: float = 0.25):
             prior[k, DIFFUSE_BASES + j - 1] = 1.0 - a
             prior[k, DIFFUSE_BASES + j] = a
     return basis, np.full(n_c, b, np.int64), prior
-
-
-def _symmetric_from(stack, b):
-    iu, ju = np.triu_indices(b)
-    a = np.zeros((len(stack), b, b))
-    a[:, iu, ju] = stack[:, :len(iu)]
-    a[:, ju, iu] = stack[:, :len(iu)]
-    return a, np.ascontiguousarray(stack[:, len(iu):])
 
 
 def surface_voxels(position, group_of_lumitexel, voxel: float):
@@ -248,14 +227,13 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     with ft.threads_for(ft.sample_count(offsets, sel) * b):
         pj._normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
                                     ft.error_matrix(intensity_weight), ata, atb)
-    iu, ju = np.triu_indices(b)
-    stack = np.concatenate([ata[:, iu, ju], atb], axis=1)
+    stack = pj.stack_normal_equations(ata, atb)
     voxel = sigma / voxels_per_sigma
     voxel_of, voxel_group, centre = surface_voxels(position, group_l, voxel)
     n_vox = len(centre)
     summed = np.zeros((n_vox, stack.shape[1]))
     np.add.at(summed, voxel_of, stack)
-    pooled_a, pooled_b = _symmetric_from(gaussian_voxel_matrix(centre, voxel_group, sigma) @ summed, b)
+    pooled_a, pooled_b = pj.unstack_normal_equations(gaussian_voxel_matrix(centre, voxel_group, sigma) @ summed)
     voxel_prior = np.zeros((n_vox, b))
     np.add.at(voxel_prior, voxel_of, prior_l)
     voxel_prior /= np.bincount(voxel_of, minlength=n_vox)[:, None]
@@ -264,19 +242,15 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     voxel_cluster = np.ascontiguousarray(representative[voxel_group], np.int32)
     coarse = np.zeros((n_vox, b))
     pj._prior_solve_kernel(pooled_a, pooled_b, voxel_cluster, nbasis, np.ascontiguousarray(voxel_prior),
-                           float(ridge), coarse)
+                           np.full(b, float(ridge)), coarse)
     del pooled_a, pooled_b
     target = np.ascontiguousarray(interpolate_voxels(coarse, centre, voxel_group, position, group_l, voxel))
     # own solve: the lobe weights are pulled to the neighbourhood's with ``fine_ridge``, the
     # diffuse ones only with ``ridge`` (albedo detail is measured well by every texel's samples)
     strength = np.full(b, float(ridge))
     strength[DIFFUSE_BASES:] = float(fine_ridge)
-    scale = np.einsum("nii->n", ata)[:, None] / b * strength[None, :]
-    idx = np.arange(b)
-    ata[:, idx, idx] += scale
-    atb += scale * target
     weights = np.zeros((n_lum, b))
-    pj._prior_solve_kernel(ata, atb, cluster, nbasis, target, 0.0, weights)
+    pj._prior_solve_kernel(ata, atb, cluster, nbasis, target, strength, weights)
     if fixed_peak:
         lobes = slice(DIFFUSE_BASES, b)
         have = weights[:, lobes].sum(axis=1)

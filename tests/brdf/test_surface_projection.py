@@ -12,7 +12,7 @@ BLUE = sy.MATERIAL_LIBRARY["blue matte"]
 def _with_exponent(params, n):
     """The same material with exponent ``n`` at the same lobe peak c^N."""
     p = np.array(params, dtype=np.float64)
-    c = np.abs(p[:, 2]) ** (p[:, 3] / n)
+    c = lf.lobe_base(p)[:, 0] ** (p[:, 3] / n)
     p[:, 1], p[:, 2], p[:, 3] = np.sign(p[:, 1]) * c, c, n
     return p
 

@@ -16,7 +16,7 @@ import numpy as np
 import pipeline  # noqa: F401
 from pipeline.brdf import lafortune
 from pipeline.geometry.raycast import RayCaster
-from pipeline.render.asset import evaluate_svbrdf, load_asset
+from pipeline.render.asset import evaluate_blend, load_asset
 
 
 def brdf_at(asset_path: Path, point) -> dict:
@@ -38,10 +38,12 @@ def brdf_at(asset_path: Path, point) -> dict:
     st = asset.st_at(hits.face, hits.bary)
     cluster, weights = asset.lookup(st)
     c = int(cluster[0])
+    corner_clusters, corner_weights = asset.blend(st)  # what the renderer uses (2x2 texels)
 
     def evaluate(u: np.ndarray, v: np.ndarray) -> np.ndarray:
         n = len(u)
-        return evaluate_svbrdf(asset.params, np.full(n, c), np.repeat(weights, n, axis=0), u, v)
+        return evaluate_blend(asset.params, np.repeat(corner_clusters, n, axis=0),
+                              np.repeat(corner_weights, n, axis=0), u, v)
 
     return {"position": np.asarray(point, float) + hits.distance[0] * direction, "st": st[0],
             "cluster": c, "weights": weights[0], "basis": asset.params[c], "evaluate": evaluate}

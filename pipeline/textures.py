@@ -15,8 +15,8 @@ texture* (:func:`fill_nearest`), so those mixes see the chart's own values inste
 For the index texture, that is the nearest surface texel's id: a nearest lookup just across a
 chart border then still finds the cluster of the chart. For weight texture ``c`` the data are
 the texels of cluster ``c`` only: surface texels of other clusters stay exactly zero (so the
-weights are never mixed across clusters), and gutter texels take the weights of the nearest
-cluster-``c`` texel when one is within the gutter width.
+weights are never mixed across clusters), and the gutter texels whose index is ``c`` take the
+weights of the nearest cluster-``c`` texel.
 """
 from __future__ import annotations
 
@@ -211,25 +211,29 @@ def index_texture(cluster_image: np.ndarray, surface: np.ndarray, gutter: int) -
     return index.astype(np.uint16)
 
 
-def weight_texture(cluster_image: np.ndarray, weight_image: np.ndarray, surface: np.ndarray,
+def weight_texture(index: np.ndarray, weight_image: np.ndarray, surface: np.ndarray,
                    cluster: int, gutter: int) -> np.ndarray:
-    """Basis-weight texture of one cluster: its texels' weights, zero on every other surface texel.
+    """Basis-weight texture of one cluster: its texels' weights, zero on every other texel.
 
-    Gutter texels (off the surface, within ``gutter`` texels of a texel of this cluster) repeat
-    the weights of the nearest texel of this cluster, so bilinear lookups and mip levels at the
-    cluster's chart borders see its own weights.
+    Gutter texels whose index (:func:`index_texture`) is this cluster repeat the weights of the
+    nearest texel of this cluster, so bilinear lookups and mip levels at the cluster's chart
+    borders see its own weights. Gating the gutter by the index makes the weight textures a
+    partition: every texel carries the weights of at most one cluster, the one its index names,
+    so summing every cluster's filtered texture never counts a gutter texel twice.
 
     Parameters
     ----------
-    cluster_image : (h, w) int; weight_image : (h, w, B) float; surface : (h, w) bool.
+    index : (h, w) int, the index texture (gutter included); weight_image : (h, w, B) float;
+    surface : (h, w) bool.
 
     Returns
     -------
     (h, w, B) float32
     """
-    mine = surface & (cluster_image == cluster)
+    own = np.asarray(index) == cluster
+    mine = surface & own
     texture = np.where(mine[..., None], weight_image, 0.0).astype(np.float32)
-    return fill_nearest(texture, mine, ~surface, gutter)
+    return fill_nearest(texture, mine, ~surface & own, gutter)
 
 
 def write_index(path, index: np.ndarray):

@@ -95,6 +95,14 @@ class MaterialFitConfig:
     highlights) takes the texture projection and PFA, which then fit each texel better."""
     surface_sigma: float = 0.02
     """Surface pooling width, as a fraction of the diagonal of the object's bounding box."""
+    surface_levels: tuple[float, ...] = (4.0, 2.0, 1.0, 0.5)
+    """Surface projection: pooling widths (times ``surface_sigma``), coarse to fine, after the
+    whole material; each level's solve is pulled to the one before it, so a texel far from every
+    observed highlight takes the material's measured lobe, not its cluster's (blob relighting
+    0.125 with the single level 1, 0.111 with 2, 1 and 0.094 with 4, 2, 1, 0.5)."""
+    lobe_widths: int = 5
+    """Surface projection: lobe bases per material, at exponents spread evenly in log over the
+    material's range (3: 0.144 on the blob, whose gold spans N = 72 to 100; 5: 0.094; 7: 0.110)."""
     surface_ridge: float = 1.0
     """Surface projection: ridge of each texel's own solve towards its neighbourhood's weights
     (relative to its normal matrix; larger = smoother lobes)."""
@@ -362,10 +370,11 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, n_samples, 
     position = np.asarray(position, dtype=np.float64)
     diagonal = float(np.linalg.norm(position.max(axis=0) - position.min(axis=0))) if len(position) else 1.0
     group = sp.material_groups(params)
-    basis, nbasis, prior = sp.group_bases(params, group, cfg.lobe_width_delta)
+    basis, nbasis, prior = sp.group_bases(params, group, cfg.lobe_width_delta, cfg.lobe_widths)
     weights, sse = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                       cfg.surface_sigma * max(diagonal, 1e-12), cfg.intensity_weight,
-                                      cfg.surface_coarse_ridge, cfg.surface_ridge, cfg.fixed_peak)
+                                      cfg.surface_coarse_ridge, cfg.surface_ridge, cfg.fixed_peak,
+                                      levels=cfg.surface_levels)
     rms_proj = ft.rms_of(sse.sum(), n_samples)
     ones = np.ones((len(cluster), 1), np.float32)
     rms_clusters, _ = _rms(params[:, None], ones, cluster, offsets, u, v, r, n_samples)

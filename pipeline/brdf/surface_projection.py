@@ -8,19 +8,24 @@ split-recluster of seed 6 also cuts one material whose exponent varies into seve
 (the blob's gold: N = 75 and N = 102), so texels of one material must share information across
 those clusters, and texture-space windows stop at every UV seam. Hence:
 
-1. **Material groups** (:func:`material_groups`): clusters whose diffuse colour and lobe peak
-   agree are one material seen at different lobe widths.
+1. **Material groups** (:func:`material_groups`): clusters whose colour (of albedo plus lobe
+   energy: a metal's colour is in its lobe), brightness and lobe peak agree are one material
+   seen at different lobe widths.
 2. **Group bases** (:func:`group_bases`), the same for every cluster of a group: three diffuse
-   bases (one per channel, the group's rho_d) and three lobe bases at exponents spanning the
-   group's range widened by ``1 -/+ delta``, each at the group's lobe *peak* ``c^N`` (Lafortune
-   peak in the mirror direction), so the lobe weights carry the peak (their sum) and the width
-   (their mix) separately, and diffuse colour is free per texel.
+   bases (one per channel, the group's rho_d) and a few lobe bases (five by default) at
+   exponents spanning the group's range widened by ``1 -/+ delta``, each at the group's lobe
+   *peak* ``c^N`` (Lafortune peak in the mirror direction), so the lobe weights carry the peak
+   (their sum) and the width (their mix) separately, and diffuse colour is free per texel.
 3. **Surface pooling** (:func:`project_surface`): each lumitexel's normal equations (eq. 7) are
-   accumulated into sparse voxels of the surface per group, blurred with a Gaussian of width
-   ``sigma`` over the voxels of the same group (a sparse matrix: O(surface area)), solved per
-   voxel (ridge towards the clusters' own BRDFs), interpolated back to every lumitexel, and
-   used as the ridge target of the lumitexel's own solve. Where a texel's samples say a lot
-   (its highlight was seen) they win; elsewhere the neighbourhood does.
+   summed over the whole group and solved (ridge towards the clusters' own BRDFs); then, coarse
+   to fine, accumulated into sparse voxels of the surface per group, blurred with a Gaussian of
+   width ``sigma`` times each of ``levels`` over the voxels of the same group (a sparse
+   matrix: O(surface area)), and solved per voxel with a ridge towards the level before,
+   interpolated to the next level's voxels; the finest level, interpolated to every
+   lumitexel, is the ridge target of the lumitexel's own solve. Where a texel's samples say a
+   lot (its highlight was seen) they win; elsewhere its neighbourhood does, and far from every
+   observed highlight the material's own measured lobe (the split-recluster's cluster of
+   "unseen" texels is biased towards one end of the material's exponents).
 4. **Fixed peak** (optional, default on): the lobe weights of each texel are rescaled so their
    sum (its lobe peak relative to the group's) equals its cluster's. A texel's samples rarely
    reach its peak, and without that the fit trades peak against width along the tail; a
@@ -42,9 +47,10 @@ from . import fitting as ft
 from . import lafortune as lf
 from . import projection as pj
 
-#: Bases per group: three diffuse (one per channel) then three lobe widths.
+#: Bases per group: three diffuse (one per channel), then the lobe widths.
 DIFFUSE_BASES = 3
-LOBE_WIDTHS = 3
+#: Default number of lobe widths per group.
+LOBE_WIDTHS = 5
 
 
 def _log_peak(params: np.ndarray) -> np.ndarray:
@@ -57,9 +63,9 @@ def material_groups(cluster_params, colour_tolerance: float = 0.15, brightness_t
                     peak_tolerance: float = 0.5) -> np.ndarray:
     """Group clusters that are one material at different lobe widths.
 
-    Two clusters are linked when their diffuse chromaticities differ by less than
-    ``colour_tolerance`` (L1), their diffuse brightness (sum of rho_d) by less than
-    ``brightness_tolerance`` in log, and their lobe peaks by less than ``peak_tolerance`` in log
+    Two clusters are linked when the chromaticities of their total reflectance (albedo
+    ``pi rho_d`` plus lobe energy, per channel) differ by less than ``colour_tolerance`` (L1),
+    its brightness (sum over channels) by less than ``brightness_tolerance`` in log, and their lobe peaks by less than ``peak_tolerance`` in log
     (mean over channels); groups are the connected components.
 
     Parameters
@@ -71,9 +77,11 @@ def material_groups(cluster_params, colour_tolerance: float = 0.15, brightness_t
     group : (C,) int64, group id per cluster (0 .. G-1, in order of first cluster).
     """
     cp = np.asarray(cluster_params, dtype=np.float64)
-    rho = np.maximum(cp[:, :, 0], 1e-9)
-    brightness = np.log(rho.sum(axis=1))
-    chroma = rho / rho.sum(axis=1, keepdims=True)
+    # the colour of everything reflected (albedo + lobe energy): a metal's diffuse term is a
+    # few per mille and its chromaticity is noise, while its lobe carries the colour
+    total = np.pi * np.maximum(cp[:, :, 0], 0.0) + lf.lobe_energy(cp).sum(axis=-1) + 1e-9
+    brightness = np.log(total.sum(axis=1))
+    chroma = total / total.sum(axis=1, keepdims=True)
     peak = _log_peak(cp).sum(axis=-2).mean(axis=-1)  # lobes summed, channels averaged
     # pairwise over a handful of clusters, then connected components
     linked = ((np.abs(chroma[:, None] - chroma[None]).sum(axis=-1) < colour_tolerance)
@@ -83,7 +91,7 @@ def material_groups(cluster_params, colour_tolerance: float = 0.15, brightness_t
     return group.astype(np.int64)  # numbered in order of each group's first cluster
 
 
-def group_bases(cluster_params, group, delta: float = 0.25):
+def group_bases(cluster_params, group, delta: float = 0.25, widths_count: int = LOBE_WIDTHS):
     """Per-cluster bases shared by the clusters of a group, and each cluster's own weights.
 
     Parameters
@@ -91,20 +99,23 @@ def group_bases(cluster_params, group, delta: float = 0.25):
     cluster_params : (C, 3, P) cluster BRDFs (any lobe count K).
     group : (C,) int from :func:`material_groups`.
     delta : the lobe bases span the group's exponents times ``1 - delta`` to ``1 + delta``.
+    widths_count : W, lobe bases per group (at least 2).
 
     Returns
     -------
-    basis : (C, 6, 3, P) float64: rho_d of the group in channel 0, 1, 2 alone (no lobe), then
+    basis : (C, 3 + W, 3, P) float64: rho_d of the group in channel 0, 1, 2 alone (no lobe), then
         the group's lobes (each lobe's mean shape ``(c_xy, c_z) / max(|c_xy|, |c_z|)`` and peak) at
-        three exponents.
-    nbasis : (C,) int64, all 6.
-    prior : (C, 6) float64, weights that reproduce each cluster's BRDF approximately in its
+        W exponents evenly spaced in log.
+    nbasis : (C,) int64, all 3 + W.
+    prior : (C, 3 + W) float64, weights that reproduce each cluster's BRDF approximately in its
         basis (its rho_d per channel; its exponent interpolated between the two nearest lobe
         widths, in log): the ridge target where nothing is measured.
     """
     cp = np.asarray(cluster_params, dtype=np.float64)
     n_c, _, p = cp.shape
-    b = DIFFUSE_BASES + LOBE_WIDTHS
+    if widths_count < 2:
+        raise ValueError(f"lobe widths must be at least 2, got {widths_count}")
+    b = DIFFUSE_BASES + widths_count
     basis = np.zeros((n_c, b, 3, p))
     prior = np.zeros((n_c, b))
     rho_d, cxy, cz, n = lf.split_params(cp)  # (C, 3), (C, K, 3) each
@@ -117,19 +128,19 @@ def group_bases(cluster_params, group, delta: float = 0.25):
         log_peak = _log_peak(cp[members]).mean(axis=0)  # (K, 3)
         shape_xy, shape_z = (cxy[members] / base).mean(axis=0), (cz[members] / base).mean(axis=0)
         widths = np.linspace(log_n.min(axis=(0, 2)) + np.log(1 - delta),
-                             log_n.max(axis=(0, 2)) + np.log(1 + delta), LOBE_WIDTHS)  # (W, K)
+                             log_n.max(axis=(0, 2)) + np.log(1 + delta), widths_count)  # (W, K)
         for k in members:
             for c in range(3):
                 basis[k, c, c, 0] = rho_g[c]
                 prior[k, c] = rho_d[k, c] / rho_g[c] if rho_g[c] > 0 else 0.0
-            for j in range(LOBE_WIDTHS):
+            for j in range(widths_count):
                 exponent = np.exp(widths[j])[:, None] * np.ones((1, 3))  # (K, 3)
                 lobe_base = np.exp(log_peak / exponent)
                 basis[k, DIFFUSE_BASES + j] = lf.join_params(np.zeros(3), shape_xy * lobe_base,
                                                              shape_z * lobe_base, exponent)
             own = np.log(np.maximum(n[k], 1e-6)).mean()
             grid = widths.mean(axis=1)
-            j = int(np.clip(np.searchsorted(grid, own), 1, LOBE_WIDTHS - 1))
+            j = int(np.clip(np.searchsorted(grid, own), 1, widths_count - 1))
             a = float(np.clip((own - grid[j - 1]) / max(grid[j] - grid[j - 1], 1e-12), 0.0, 1.0))
             prior[k, DIFFUSE_BASES + j - 1] = 1.0 - a
             prior[k, DIFFUSE_BASES + j] = a
@@ -191,9 +202,35 @@ def interpolate_voxels(values, centre, voxel_group, position, group_of_lumitexel
     return out
 
 
+def _solve_pooled(stack, prior, cluster, nbasis, ridge: float) -> np.ndarray:
+    """Solve pooled normal equations, pulled towards ``prior`` by a ridge relative to their mean
+    diagonal (see :func:`projection.ridge_nnls`).
+
+    The ridge is relative to the whole pooled matrix, so it grows with the amount pooled: a wide
+    level moves from its prior only where its highlights say so clearly. (A pull worth a fixed
+    number of texels instead let the wide levels follow a few highlights: blob relighting 0.112
+    at best, against 0.094.)
+
+    Parameters
+    ----------
+    stack : (V, B(B+1)/2 + B) pooled normal equations (:func:`projection.stack_normal_equations`).
+    prior : (V, B) float; cluster : (V,) int, a cluster standing for each (it gives the basis size).
+
+    Returns
+    -------
+    (V, B) float64 non-negative weights.
+    """
+    a, rhs = pj.unstack_normal_equations(stack)
+    out = np.zeros(rhs.shape)
+    pj._prior_solve_kernel(a, rhs, np.ascontiguousarray(cluster, np.int32), nbasis,
+                           np.ascontiguousarray(prior, dtype=np.float64), np.full(rhs.shape[1], float(ridge)), out)
+    return out
+
+
 def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position, sigma: float,
                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, ridge: float = pj.DEFAULT_RIDGE,
-                    fine_ridge: float = 1.0, fixed_peak: bool = True, voxels_per_sigma: float = 2.5):
+                    fine_ridge: float = 1.0, fixed_peak: bool = True, voxels_per_sigma: float = 2.5,
+                    levels: tuple = (1.0,)):
     """Eq. 7 with the lobe weights pooled over the surface (see the module docstring).
 
     Parameters
@@ -207,7 +244,10 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         diffuse weights towards its pooled ones (relative to the mean diagonal of the normal matrix).
     fine_ridge : ridge of each lumitexel's lobe weights towards its pooled ones (relative).
     fixed_peak : rescale each lumitexel's lobe weights to its cluster's lobe sum.
-    voxels_per_sigma : voxel size is ``sigma / voxels_per_sigma``.
+    voxels_per_sigma : voxel size is ``sigma / voxels_per_sigma`` at each level.
+    levels : pooling widths in units of ``sigma``, coarse to fine; before them the whole group
+        is pooled. Each level's voxel solves are pulled (``ridge``) to the level before, the
+        lumitexels' own solves to the last.
 
     Returns
     -------
@@ -228,23 +268,30 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         pj._normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
                                     ft.error_matrix(intensity_weight), ata, atb)
     stack = pj.stack_normal_equations(ata, atb)
-    voxel = sigma / voxels_per_sigma
-    voxel_of, voxel_group, centre = surface_voxels(position, group_l, voxel)
-    n_vox = len(centre)
-    summed = np.zeros((n_vox, stack.shape[1]))
-    np.add.at(summed, voxel_of, stack)
-    pooled_a, pooled_b = pj.unstack_normal_equations(gaussian_voxel_matrix(centre, voxel_group, sigma) @ summed)
-    voxel_prior = np.zeros((n_vox, b))
-    np.add.at(voxel_prior, voxel_of, prior_l)
-    voxel_prior /= np.bincount(voxel_of, minlength=n_vox)[:, None]
-    # any cluster of the group stands for the voxel: they share the basis
     representative = np.array([np.flatnonzero(np.asarray(group) == g)[0] for g in range(int(np.max(group)) + 1)])
-    voxel_cluster = np.ascontiguousarray(representative[voxel_group], np.int32)
-    coarse = np.zeros((n_vox, b))
-    pj._prior_solve_kernel(pooled_a, pooled_b, voxel_cluster, nbasis, np.ascontiguousarray(voxel_prior),
-                           np.full(b, float(ridge)), coarse)
-    del pooled_a, pooled_b
-    target = np.ascontiguousarray(interpolate_voxels(coarse, centre, voxel_group, position, group_l, voxel))
+    # coarse to fine: the whole group, then each sigma of ``levels``; each solve is pulled to
+    # the level before it, so a texel far from every observation inherits the material's
+    # measured lobe rather than its cluster's exponent
+    n_groups = len(representative)
+    group_prior = np.zeros((n_groups, b))
+    np.add.at(group_prior, group_l, prior_l)
+    group_prior /= np.maximum(np.bincount(group_l, minlength=n_groups), 1)[:, None]
+    group_stack = np.zeros((n_groups, stack.shape[1]))
+    np.add.at(group_stack, group_l, stack)
+    previous = _solve_pooled(group_stack, group_prior, representative, nbasis, ridge)
+    prior_at = lambda points, point_group: previous[point_group]  # noqa: E731
+    for scale in levels:
+        level_sigma = sigma * scale
+        voxel = level_sigma / voxels_per_sigma
+        voxel_of, voxel_group, centre = surface_voxels(position, group_l, voxel)
+        summed = np.zeros((len(centre), stack.shape[1]))
+        np.add.at(summed, voxel_of, stack)
+        blur = gaussian_voxel_matrix(centre, voxel_group, level_sigma)
+        coarse = _solve_pooled(blur @ summed, prior_at(centre, voxel_group),
+                               representative[voxel_group], nbasis, ridge)
+        prior_at = (lambda c_, cen_, vg_, vox_: lambda points, point_group: interpolate_voxels(
+            c_, cen_, vg_, points, point_group, vox_))(coarse, centre, voxel_group, voxel)
+    target = np.ascontiguousarray(prior_at(position, group_l))
     # own solve: the lobe weights are pulled to the neighbourhood's with ``fine_ridge``, the
     # diffuse ones only with ``ridge`` (albedo detail is measured well by every texel's samples)
     strength = np.full(b, float(ridge))

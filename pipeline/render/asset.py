@@ -17,9 +17,14 @@ Mesh
     mesh of the stage: points, faceVertexIndices, normals, the uv primvar (any interpolation,
     indexed or not); transformed to world space by the prim's local-to-world matrix.
 
-BRDF at a surface point (seed eq. 2 per basis): ``f = sum_b w_b f_(c,b)`` with ``c`` the index
-texel containing the point (nearest, never filtered: ids are labels) and ``w`` the bilinear
-lookup in cluster ``c``'s weight texture, evaluated in the frame of the interpolated normal.
+BRDF at a surface point (seed eq. 2 per basis): ``f = sum_b w_b f_(c,b)`` with ``c`` from the
+index texture (never filtered: ids are labels) and ``w`` from cluster ``c``'s weight texture,
+evaluated in the frame of the interpolated normal. Between texel centres the lookup is bilinear
+in the BRDF, as the seed's per-cluster textures intend: each of the 2x2 texels around the point
+contributes its own cluster's BRDF with its own weights, i.e. ``f = sum_c sum_b bilerp(W_c)_b
+f_(c,b)`` over every cluster ``c`` (weight texture ``c`` is zero outside cluster ``c``). Taking
+``c`` from the nearest texel alone and bilinear weights from its texture would instead darken a
+one-texel line along every boundary between two clusters (the neighbour's texels are zero there).
 """
 from __future__ import annotations
 
@@ -87,7 +92,10 @@ class LafortuneAsset:
         return _corner_interpolate(self.corner_st, face, bary)
 
     def lookup(self, st: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Cluster ids and basis weights at texture coordinates.
+        """The nearest texel's cluster and that cluster's bilinear weights, per point.
+
+        A one-cluster view (cluster maps, reading a texel's BRDF); rendering uses :meth:`blend`,
+        which also counts the neighbouring clusters' share near a cluster boundary.
 
         Parameters
         ----------
@@ -118,8 +126,36 @@ class LafortuneAsset:
         -------
         f : (n, 3) float64; zero on texels of no cluster (``empty_index``).
         """
-        cluster, weights = self.lookup(self.st_at(surface.face, surface.bary))
-        return evaluate_svbrdf(self.params, cluster, weights, u, v)
+        clusters, weights = self.blend(self.st_at(surface.face, surface.bary))
+        return evaluate_blend(self.params, clusters, weights, u, v)
+
+    def blend(self, st: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The 2x2 index texels around each point with their bilinear share of their weights.
+
+        Parameters
+        ----------
+        st : (n, 2) float, USD texture coordinates.
+
+        Returns
+        -------
+        clusters : (n, 4) int32, index texel ids. A corner on an empty texel (an atlas without
+            index gutters) takes the cluster of the point's own texel, whose weight texture's
+            gutter then supplies the value; ``empty_index`` when that texel is empty too.
+        weights : (n, 4, B) float64, each corner's basis weights (from its own cluster's
+            weight texture) times its bilinear factor; 0 at empty corners.
+        """
+        rows, cols, factors = bilinear_corners(self.index.shape, st)
+        clusters = self.index[rows, cols]
+        empty = (clusters < 0) | (clusters >= self.cluster_count)
+        if empty.any():
+            own = np.broadcast_to(lookup_nearest(self.index, st)[:, None], clusters.shape)
+            clusters = np.where(empty, own, clusters)
+        weights = np.zeros(clusters.shape + (self.basis_count,))
+        for c in np.unique(clusters):
+            if 0 <= c < self.cluster_count:
+                corner = clusters == c
+                weights[corner] = self.weights[c][rows[corner], cols[corner]] * factors[corner][:, None]
+        return clusters, weights
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -151,6 +187,32 @@ def evaluate_svbrdf(params: np.ndarray, cluster: np.ndarray, weights: np.ndarray
 
 
 # --------------------------------------------------------------------------- texture lookups
+def evaluate_blend(params: np.ndarray, clusters: np.ndarray, weights: np.ndarray,
+                   u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``f = sum_k sum_b w_kb f_(c_k,b)(u, v)`` over a few (cluster, weights) pairs per sample.
+
+    Parameters
+    ----------
+    params : (C, B, 3, P) float, basis BRDFs per cluster.
+    clusters : (n, K) int, cluster id of each pair (e.g. the 2x2 texels of :meth:`LafortuneAsset.blend`).
+    weights : (n, K, B) float, basis weights of each pair.
+    u, v : (n, 3) float, local light / view directions.
+
+    Returns
+    -------
+    f : (n, 3) float64
+    """
+    f = np.zeros((len(clusters), 3))
+    for c in np.unique(clusters):
+        if not 0 <= c < params.shape[0]:
+            continue
+        mine = clusters == c
+        sel = np.flatnonzero(mine.any(axis=1))  # most samples see one cluster only: one evaluation
+        summed = np.einsum("nk,nkb->nb", mine[sel], weights[sel])
+        f[sel] += evaluate_svbrdf(params, np.full(len(sel), c), summed, u[sel], v[sel])
+    return f
+
+
 def lookup_nearest(texture: np.ndarray, st: np.ndarray) -> np.ndarray:
     """Value of the texel containing each ``st`` (no filtering), clamped to the image.
 
@@ -170,6 +232,35 @@ def lookup_nearest(texture: np.ndarray, st: np.ndarray) -> np.ndarray:
     return texture[row, col]
 
 
+def bilinear_corners(shape: tuple[int, int], st: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 2x2 texel centres around each point and their bilinear factors (clamped at the border).
+
+    Parameters
+    ----------
+    shape : (h, w) of the texture.
+    st : (n, 2) float, USD texture coordinates.
+
+    Returns
+    -------
+    rows, cols : (n, 4) int64, texel of each corner (row 0 at the top).
+    factors : (n, 4) float64, bilinear factors (they sum to 1).
+    """
+    height, width = shape[:2]
+    xy = conventions.st_to_texel(st, width, height) - 0.5  # lattice of texel centres
+    x0 = np.floor(xy[:, 0])
+    y0 = np.floor(xy[:, 1])
+    fx = xy[:, 0] - x0
+    fy = xy[:, 1] - y0
+    x0 = x0.astype(np.int64)
+    y0 = y0.astype(np.int64)
+    xa, xb = np.clip(x0, 0, width - 1), np.clip(x0 + 1, 0, width - 1)
+    ya, yb = np.clip(y0, 0, height - 1), np.clip(y0 + 1, 0, height - 1)
+    rows = np.stack([ya, ya, yb, yb], axis=1)
+    cols = np.stack([xa, xb, xa, xb], axis=1)
+    factors = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+    return rows, cols, factors
+
+
 def lookup_bilinear(texture: np.ndarray, st: np.ndarray) -> np.ndarray:
     """Bilinear lookup between texel centres, clamped at the image border.
 
@@ -182,20 +273,9 @@ def lookup_bilinear(texture: np.ndarray, st: np.ndarray) -> np.ndarray:
     -------
     (n, c) float64
     """
-    height, width = texture.shape[:2]
-    xy = conventions.st_to_texel(st, width, height) - 0.5  # lattice of texel centres
-    x0 = np.floor(xy[:, 0])
-    y0 = np.floor(xy[:, 1])
-    fx = (xy[:, 0] - x0)[:, None]
-    fy = (xy[:, 1] - y0)[:, None]
-    x0 = x0.astype(np.int64)
-    y0 = y0.astype(np.int64)
-    xa, xb = np.clip(x0, 0, width - 1), np.clip(x0 + 1, 0, width - 1)
-    ya, yb = np.clip(y0, 0, height - 1), np.clip(y0 + 1, 0, height - 1)
-    tex = texture.astype(np.float64, copy=False)
-    top = tex[ya, xa] * (1.0 - fx) + tex[ya, xb] * fx
-    bottom = tex[yb, xa] * (1.0 - fx) + tex[yb, xb] * fx
-    return top * (1.0 - fy) + bottom * fy
+    rows, cols, factors = bilinear_corners(texture.shape, st)
+    corners = texture[rows, cols].astype(np.float64, copy=False)  # (n, 4, c)
+    return np.einsum("nk,nkc->nc", factors, corners)
 
 
 def read_index_texture(path: str | Path) -> np.ndarray:

@@ -185,7 +185,7 @@ def write_maps(folder: Path, inputs: AssetInputs, config: Config) -> Maps:
     clusters = inputs.shape[0]
     weight_paths = []
     for c in range(clusters):
-        texture = textures.weight_texture(cluster_image, weight_image, surface, c, config.gutter)
+        texture = textures.weight_texture(index, weight_image, surface, c, config.gutter)
         weight_paths.append(textures.write_float(folder / f"weights_{c:02d}.exr", texture))
 
     values = textures.preview_values(inputs.basis_params, cluster_image, weight_image, surface)

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from pipeline.brdf import lafortune as lf
 from pipeline.brdf import surface_projection as sp
@@ -24,17 +25,27 @@ def test_material_groups_join_exponent_variants_only():
     assert len({group[0], group[1], group[2]}) == 3
 
 
+def test_material_groups_judge_a_metal_by_its_lobe_colour():
+    """Gold's diffuse term is a few per mille: its chromaticity is noise (the blob's two gold
+    clusters differ by 0.17 in it), while the lobe carries the colour."""
+    other = _with_exponent(GOLD, 70.0)
+    other[:, 0] = other[:, 0].mean() * np.array([0.6, 1.0, 1.6])  # a bluish diffuse of the same size
+    group = sp.material_groups(np.stack([GOLD, other, RED]))
+    assert group[0] == group[1] != group[2]
+
+
 def test_group_bases_prior_reproduces_each_cluster():
     clusters = np.stack([_with_exponent(GOLD, 70.0), GOLD])
     group = np.array([0, 0])
     basis, nbasis, prior = sp.group_bases(clusters, group)
-    assert basis.shape == (2, 6, 3, 4) and np.all(nbasis == 6)
+    width = 3 + sp.LOBE_WIDTHS
+    assert basis.shape == (2, width, 3, 4) and np.all(nbasis == width)
     np.testing.assert_array_equal(basis[0], basis[1])  # one basis per group
     rng = np.random.default_rng(0)
     u = sy._hemisphere(rng, 2000)
     v = sy._around(rng, u * [-1.0, -1.0, 1.0], 0.05)  # near the mirror: where the lobe matters
     for k in range(2):
-        f_basis = sum(prior[k, j] * lf.evaluate(basis[k, j], u, v) for j in range(6))
+        f_basis = sum(prior[k, j] * lf.evaluate(basis[k, j], u, v) for j in range(width))
         f_true = lf.evaluate(clusters[k], u, v)
         np.testing.assert_allclose(prior[k, 3:].sum(), 1.0)  # the lobe peak is the cluster's
         assert np.median(np.abs(f_basis - f_true) / f_true) < 0.05
@@ -66,18 +77,24 @@ def _plane_capture(seed=0, size=30, seen=10):
     return texel, position, truth, offsets, u, v, r
 
 
-def test_surface_pooling_carries_the_lobe_width_to_texels_that_never_saw_it():
+@pytest.mark.parametrize("sigma,ridge,levels", [
+    (0.01, 1e-4, (1.0,)),  # one level wide enough to reach the unseen texels, a weak voxel ridge
+    (0.002, 1e-4, (1.0,)),  # 3 sigma = 6 mm < 10 mm: only the whole-material level reaches them
+    (0.004, 0.01, (4.0, 2.0, 1.0, 0.5)),  # the defaults' levels
+])
+def test_surface_pooling_carries_the_lobe_width_to_texels_that_never_saw_it(sigma, ridge, levels):
     texel, position, truth, offsets, u, v, r = _plane_capture()
     clusters = RED[None]  # N = 41: wrong for this surface
     group = sp.material_groups(clusters)
     basis, nbasis, prior = sp.group_bases(clusters, group)
+    width = basis.shape[1]
     cluster = np.zeros(len(texel), np.int32)
-    # a small voxel ridge: the default's pull towards the cluster BRDF would hide the mechanism
     weights, sse = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
-                                      sigma=0.01, ridge=1e-4)
-    assert weights.shape == (len(texel), 6) and np.all(weights >= 0) and sse.shape == (len(texel),)
+                                      sigma=sigma, ridge=ridge, levels=levels)
+    assert weights.shape == (len(texel), width) and np.all(weights >= 0) and sse.shape == (len(texel),)
     np.testing.assert_allclose(weights[:, 3:].sum(axis=1), 1.0, rtol=1e-5)  # fixed peak
     # the lobe 8 degrees off the mirror direction, at texels whose samples never came near it
+    # (columns >= 20: at least 10 mm from the columns < 10 that saw it)
     rng = np.random.default_rng(5)
     unseen = np.flatnonzero(texel[:, 0] >= 20)
     du = sy._hemisphere(rng, len(unseen), min_cos=0.5)
@@ -86,7 +103,7 @@ def test_surface_pooling_carries_the_lobe_width_to_texels_that_never_saw_it():
     perp /= np.linalg.norm(perp, axis=1, keepdims=True)
     dv = np.cos(np.radians(8)) * axis + np.sin(np.radians(8)) * perp
     f_true = lf.evaluate(truth[unseen], du, dv)
-    f_fit = sum(weights[unseen, j, None] * lf.evaluate(basis[0, j], du, dv) for j in range(6))
+    f_fit = sum(weights[unseen, j, None] * lf.evaluate(basis[0, j], du, dv) for j in range(width))
     f_prior = lf.evaluate(RED, du, dv)
     error_fit = np.median(np.abs(f_fit - f_true) / f_true)
     error_prior = np.median(np.abs(f_prior - f_true) / f_true)

@@ -83,3 +83,26 @@ def test_missing_texture_is_named(tmp_path):
     (tmp_path / "weights_01.exr").unlink()
     with pytest.raises(AssetError, match="weights_01.exr"):
         load_asset(path)
+
+
+def test_cluster_boundaries_blend_without_a_seam(tmp_path):
+    """Two clusters with the same BRDF side by side, each weight texture zero outside its own
+    cluster (the contract): the rendering must be uniform across the boundary. Reading only the
+    nearest texel's cluster texture bilinearly would halve the weights along the boundary."""
+    points = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], dtype=np.float64)
+    faces = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
+    normals = np.tile([0.0, 0.0, 1.0], (4, 1))
+    st = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64)
+    index = np.zeros((8, 8), dtype=np.uint16)
+    index[:, 4:] = 1
+    weights = [(index == c)[..., None].astype(np.float32) for c in (0, 1)]
+    params = np.zeros((2, 1, 3, 4))
+    params[..., 0] = 0.5
+    path = write_asset(tmp_path, points, faces, normals, st, None, "vertex", index, 65535, weights, params)
+    camera = Camera(64, 64, 60.0, 60.0, 32.0, 32.0, look_at([0, 0, 3.0], [0, 0, 0], up=(0, 1, 0)))
+    light = Light("directional", np.ones(3), direction=np.array([0.0, 0.0, 1.0]))
+    result = render(path, camera, light, supersampling=1)
+    inside = result.coverage.copy()
+    inside[[0, -1], :] = inside[:, [0, -1]] = False
+    values = result.image[..., 0][inside]
+    np.testing.assert_allclose(values, 0.5, rtol=1e-6)  # irradiance 1 at normal incidence, f = rho_d

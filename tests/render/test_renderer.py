@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from asset_writer import S_SPLIT, T_SPLIT, known_cluster, known_weights, mesh_transform, sphere_asset
+from asset_writer import INDEX_SIZE, S_SPLIT, T_SPLIT, known_cluster, known_weights, mesh_transform, sphere_asset
 from pipeline import conventions
 from pipeline.brdf import lafortune
 from pipeline.geometry.mesh import face_normals, interpolate, load_mesh
@@ -55,7 +55,10 @@ def _direct(local, transform, camera, light):
     image = np.zeros((camera.height * camera.width, 3))
     image[hits.hit] = radiance
     near_edge = np.zeros(len(hits.hit), dtype=bool)
-    near_edge[hits.hit] = (np.abs(st[:, 0] - S_SPLIT) < 2e-3) | (np.abs(st[:, 1] - T_SPLIT) < 2e-3) \
+    # Within half a texel of a cluster boundary the renderer blends the two clusters' BRDFs
+    # bilinearly (the textures resolve the boundary to a texel); the analytic one switches.
+    half_s, half_t = 0.5 / INDEX_SIZE[1] + 1e-3, 0.5 / INDEX_SIZE[0] + 1e-3
+    near_edge[hits.hit] = (np.abs(st[:, 0] - S_SPLIT) < half_s) | (np.abs(st[:, 1] - T_SPLIT) < half_t) \
         | (np.abs(st[:, 0] - 0.1) < 2e-3) | (np.abs(st[:, 0] - 0.9) < 2e-3) | (np.abs(geometric) < 1e-4)
     shape = (camera.height, camera.width)
     clusters = np.full(len(hits.hit), -1)

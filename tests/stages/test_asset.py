@@ -246,7 +246,7 @@ def test_weight_textures_are_zero_outside_their_cluster(strip):
     for c, path in enumerate(paths):
         weights = read_float(path)
         assert weights.shape == (HEIGHT, WIDTH, 2)
-        assert np.all(weights[surface & (index != c)] == 0.0)
+        assert np.all(weights[index != c] == 0.0)  # a partition: gutter texels too
         assert np.all(weights[index == textures.EMPTY_INDEX] == 0.0)
         mine = truth["cluster"] == c
         np.testing.assert_array_equal(weights[rows[mine], cols[mine]], truth["weights"][mine])

@@ -106,11 +106,15 @@ class MaterialFitConfig:
     surface_ridge: float = 1.0
     """Surface projection: ridge of each texel's own solve towards its neighbourhood's weights
     (relative to its normal matrix; larger = smoother lobes)."""
-    surface_coarse_ridge: float = 0.01
-    """Surface projection: ridge of the pooled (voxel) solves towards the clusters' own BRDFs,
-    relative to the pooled normal matrix, whose diagonal the diffuse bases dominate, so it also
-    pulls the lobe widths towards the cluster's where highlights were seen (blob relighting
-    0.125 at 0.01, 0.128 at 1e-4)."""
+    surface_coarse_ridge: tuple[float, ...] = (0.003, 0.01, 0.03)
+    """Surface projection: ridge of the pooled (voxel) solves towards the level before, relative
+    to the pooled normal matrix (small: a material's highlights lead; large: its clusters' own
+    lobes do). Several values: each material takes the one that best predicts held-out shots
+    (``validation_folds``); one value: used as is (blob relighting 0.094 at 0.01, 0.091 at
+    0.003, 0.122 at 0.001, 0.125 at 0.1)."""
+    validation_folds: int = 3
+    """Surface projection: shots are split into this many folds (shot id modulo it) to choose
+    ``surface_coarse_ridge`` per material: each fold is left out in turn and predicted."""
     fixed_peak: bool = True
     """Surface projection: every texel keeps its cluster's lobe peak (c^N); its samples choose
     the lobe width. Off for materials whose specular strength varies within a cluster."""
@@ -162,6 +166,11 @@ class MaterialFit:
     """(3, P) float32 the average BRDF."""
     projection: str = "texture"
     """The projection used ("surface" or "texture", see ``MaterialFitConfig.projection``)."""
+    material_group: list = field(default_factory=list)
+    """Surface projection: the material group of each cluster (clusters of one material)."""
+    pooling_ridge: list = field(default_factory=list)
+    """Surface projection: the pooling ridge each cluster's group took (leave-shots-out choice
+    among ``MaterialFitConfig.surface_coarse_ridge``)."""
 
     def to_dict(self) -> dict:
         """JSON-friendly summary (figures, timings, cluster BRDFs; no per-lumitexel arrays)."""
@@ -246,7 +255,7 @@ def _rms(basis, weights, cluster, offsets, u, v, r, n_samples):
 
 
 def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialFitConfig(),
-                  progress=None, position=None, censored=None) -> MaterialFit:
+                  progress=None, position=None, censored=None, sample_shot=None) -> MaterialFit:
     """Fit spatially varying materials to lumitexels (seed sections 5 - 7).
 
     Parameters
@@ -261,6 +270,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         texel 4-neighbour, else cluster 0 with its own BRDF)
     censored : (S,) bool, optional: samples whose ``r`` is only a lower bound (clipped
         highlights); None = none
+    sample_shot : (S,) int, optional: the shot of each sample, for the surface projection's
+        leave-shots-out choice of its ridge (without it, the middle candidate is used)
 
     Returns
     -------
@@ -333,9 +344,10 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     if mode not in ("surface", "texture"):
         raise ValueError(f'projection must be "auto", "surface" or "texture", got {cfg.projection!r}')
     surface = mode == "surface" and position is not None
+    pooling = {}
     if surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_on_surface(
-            params, cluster, offsets, u, v, r, position, n_samples, cfg, report, timings)
+            params, cluster, offsets, u, v, r, position, sample_shot, n_samples, cfg, report, timings, pooling)
         # a safeguard, not a tuning: group bases that cannot represent the clusters (the pooled
         # fit far worse than the cluster BRDFs themselves) fall back to the seed's projection
         surface = not rms_proj > 2.0 * rms_clusters
@@ -359,22 +371,29 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         rms_projected=rms_proj, rms_pfa=rms_pfa,
         rms_by_cluster_count=[(int(c), float(x)) for c, x in clus.history],
         timings=timings, single_params=single.astype(np.float32),
-        projection="surface" if surface else "texture")
+        projection="surface" if surface else "texture",
+        material_group=pooling.get("group", []) if surface else [],
+        pooling_ridge=pooling.get("ridge", []) if surface else [])
 
 
-def _project_on_surface(params, cluster, offsets, u, v, r, position, n_samples, cfg, report, timings):
+def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot, n_samples, cfg, report,
+                        timings, pooling):
     """Eq. 7 with group bases and surface pooling (:mod:`surface_projection`); no PFA (the
-    group bases span diffuse colour and lobe width by construction)."""
+    group bases span diffuse colour and lobe width by construction). Fills ``pooling`` with the
+    group and chosen ridge of every cluster."""
     t = time.perf_counter()
     report("project", 0.0)
     position = np.asarray(position, dtype=np.float64)
     diagonal = float(np.linalg.norm(position.max(axis=0) - position.min(axis=0))) if len(position) else 1.0
     group = sp.material_groups(params)
     basis, nbasis, prior = sp.group_bases(params, group, cfg.lobe_width_delta, cfg.lobe_widths)
-    weights, sse = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
-                                      cfg.surface_sigma * max(diagonal, 1e-12), cfg.intensity_weight,
-                                      cfg.surface_coarse_ridge, cfg.surface_ridge, cfg.fixed_peak,
-                                      levels=cfg.surface_levels)
+    weights, sse, chosen = sp.project_surface(
+        basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+        cfg.surface_sigma * max(diagonal, 1e-12), cfg.intensity_weight, cfg.surface_coarse_ridge,
+        cfg.surface_ridge, cfg.fixed_peak, levels=cfg.surface_levels, sample_shot=sample_shot,
+        folds=cfg.validation_folds)
+    pooling["group"] = [int(g) for g in group]
+    pooling["ridge"] = [float(chosen[g]) for g in group]
     rms_proj = ft.rms_of(sse.sum(), n_samples)
     ones = np.ones((len(cluster), 1), np.float32)
     rms_clusters, _ = _rms(params[:, None], ones, cluster, offsets, u, v, r, n_samples)

@@ -181,25 +181,92 @@ def gaussian_voxel_matrix(centre, voxel_group, sigma: float) -> sparse.csr_matri
     return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape)
 
 
-def interpolate_voxels(values, centre, voxel_group, position, group_of_lumitexel, voxel: float, k: int = 8):
-    """Values at lumitexels from the ``k`` nearest voxel centres of their group (Gaussian weights
-    of width one voxel): smooth where a nearest-voxel lookup would leave voxel-sized steps.
+def interpolation_matrix(centre, voxel_group, points, point_group, voxel: float, k: int = 8) -> sparse.csr_matrix:
+    """``(n, V)`` sparse weights of the ``k`` nearest voxel centres of each point's group
+    (Gaussian of width one voxel, rows summing to 1): smooth where a nearest-voxel lookup would
+    leave voxel-sized steps. ``matrix @ values (V, q)`` interpolates.
 
-    values : (V, q); returns (L, q) float64.
+    Parameters
+    ----------
+    centre : (V, 3) float; voxel_group : (V,) int; points : (n, 3) float; point_group : (n,) int.
     """
-    out = np.zeros((len(position), values.shape[1]))
-    for g in np.unique(voxel_group):
+    points = np.asarray(points, np.float64)
+    rows, cols, vals = [], [], []
+    for g in np.unique(point_group):
         vox = np.flatnonzero(voxel_group == g)
-        lum = np.flatnonzero(group_of_lumitexel == g)
-        if len(lum) == 0:
-            continue
+        pts = np.flatnonzero(point_group == g)
         kk = min(k, len(vox))
-        dist, near = cKDTree(centre[vox]).query(np.asarray(position, np.float64)[lum], k=kk)
-        dist, near = dist.reshape(len(lum), kk), near.reshape(len(lum), kk)
-        weight = np.exp(-0.5 * (dist / voxel) ** 2) + 1e-300
-        weight /= weight.sum(axis=1, keepdims=True)
-        out[lum] = np.einsum("lk,lkq->lq", weight, values[vox][near])
-    return out
+        dist, idx = cKDTree(centre[vox]).query(points[pts], k=kk)
+        dist, idx = dist.reshape(len(pts), kk), idx.reshape(len(pts), kk)
+        w = np.exp(-0.5 * (dist / voxel) ** 2) + 1e-300
+        rows.append(np.repeat(pts, kk))
+        cols.append(vox[idx].ravel())
+        vals.append((w / w.sum(axis=1, keepdims=True)).ravel())
+    shape = (len(points), len(centre))
+    if not rows:
+        return sparse.csr_matrix(shape)
+    return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape)
+
+
+class SurfacePyramid:
+    """The pooling geometry of :func:`project_surface`: fixed by the positions, not the samples.
+
+    Built once (voxels, Gaussian matrices, interpolation weights take most of the time), then
+    :meth:`targets` pools any set of normal equations with any ridge, which lets the ridge be
+    chosen by validation on held-out shots at little cost.
+
+    Parameters
+    ----------
+    position : (L, 3) float; group_of_lumitexel : (L,) int; sigma : pooling width (scene units);
+    levels : widths in units of ``sigma``, coarse to fine; voxels_per_sigma : voxel = width / this.
+    """
+
+    def __init__(self, position, group_of_lumitexel, sigma: float, levels=(1.0,), voxels_per_sigma: float = 2.5):
+        self.group = np.asarray(group_of_lumitexel, np.int64)
+        self.n_groups = int(self.group.max()) + 1 if len(self.group) else 0
+        n_lum = len(self.group)
+        self.group_sum = sparse.csr_matrix((np.ones(n_lum), (self.group, np.arange(n_lum))), shape=(self.n_groups, n_lum))
+        self.levels = []  # (aggregate: voxel sums, blur, voxel_group, interpolation from the level before)
+        before = None  # (centre, voxel_group, voxel) of the level before; None: the whole group
+        for scale in levels:
+            width = sigma * scale
+            voxel = width / voxels_per_sigma
+            voxel_of, voxel_group, centre = surface_voxels(position, self.group, voxel)
+            aggregate = sparse.csr_matrix((np.ones(n_lum), (voxel_of, np.arange(n_lum))), shape=(len(centre), n_lum))
+            blur = gaussian_voxel_matrix(centre, voxel_group, width)
+            link = None if before is None else interpolation_matrix(*before[:2], centre, voxel_group, before[2])
+            self.levels.append((aggregate, blur, voxel_group, link))  # blur @ aggregate is much denser
+            before = (centre, voxel_group, voxel)
+        self.to_lumitexels = None if before is None else interpolation_matrix(*before[:2], position, self.group, before[2])
+
+    def pool(self, stack) -> list:
+        """Pooled normal equations: the whole group's ``(G, S)``, then each level's ``(V_l, S)``.
+
+        stack : (L, S) stacked normal equations per lumitexel.
+        """
+        return [self.group_sum @ stack] + [blur @ (aggregate @ stack) for aggregate, blur, _, _ in self.levels]
+
+    def targets(self, pooled, prior_of_lumitexel, representative, nbasis, ridge: float) -> np.ndarray:
+        """Pooled weights at every lumitexel, coarse to fine, each solve pulled to the one before.
+
+        Parameters
+        ----------
+        pooled : from :meth:`pool`; prior_of_lumitexel : (L, B);
+        representative : (G,) int, a cluster of each group; ridge : relative ridge of every solve.
+
+        Returns
+        -------
+        (L, B) float64
+        """
+        counts = np.maximum(np.bincount(self.group, minlength=self.n_groups), 1)[:, None]
+        group_prior = (self.group_sum @ prior_of_lumitexel) / counts
+        weights = _solve_pooled(pooled[0], group_prior, representative, nbasis, ridge)
+        for level_pooled, (_, _, voxel_group, link) in zip(pooled[1:], self.levels):
+            prior = weights[voxel_group] if link is None else link @ weights
+            weights = _solve_pooled(level_pooled, prior, representative[voxel_group], nbasis, ridge)
+        if self.to_lumitexels is None:
+            return weights[self.group]
+        return self.to_lumitexels @ weights
 
 
 def _solve_pooled(stack, prior, cluster, nbasis, ridge: float) -> np.ndarray:
@@ -220,17 +287,64 @@ def _solve_pooled(stack, prior, cluster, nbasis, ridge: float) -> np.ndarray:
     -------
     (V, B) float64 non-negative weights.
     """
-    a, rhs = pj.unstack_normal_equations(stack)
+    a, rhs = pj.unstack_normal_equations(np.asarray(stack, dtype=np.float64))
     out = np.zeros(rhs.shape)
     pj._prior_solve_kernel(a, rhs, np.ascontiguousarray(cluster, np.int32), nbasis,
                            np.ascontiguousarray(prior, dtype=np.float64), np.full(rhs.shape[1], float(ridge)), out)
     return out
 
 
+def _normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight):
+    """Per-lumitexel normal equations of eq. 7, ``ata (L, B, B)``, ``atb (L, B)``."""
+    sel = ft._sel(offsets, None)
+    b = basis.shape[1]
+    ata = np.zeros((len(sel), b, b))
+    atb = np.zeros((len(sel), b))
+    with ft.threads_for(ft.sample_count(offsets, sel) * b):
+        pj._normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
+                                    ft.error_matrix(intensity_weight), ata, atb)
+    return ata, atb
+
+
+def _own_solve(ata, atb, cluster, nbasis, target, prior_l, ridge, fine_ridge, fixed_peak):
+    """Each lumitexel's eq. 7 pulled to its pooled ``target``; then the fixed peak (see module)."""
+    b = atb.shape[1]
+    # the lobe weights are pulled to the neighbourhood's with ``fine_ridge``, the diffuse ones
+    # only with ``ridge`` (albedo detail is measured well by every texel's samples)
+    strength = np.full(b, float(ridge))
+    strength[DIFFUSE_BASES:] = float(fine_ridge)
+    weights = np.zeros((len(atb), b))
+    pj._prior_solve_kernel(ata, atb, cluster, nbasis, np.ascontiguousarray(target), strength, weights)
+    if fixed_peak:
+        lobes = slice(DIFFUSE_BASES, b)
+        have = weights[:, lobes].sum(axis=1)
+        want = prior_l[:, lobes].sum(axis=1)
+        scale = np.where(have > 1e-9, want / np.maximum(have, 1e-9), 0.0)
+        weights[:, lobes] *= scale[:, None]
+        none = have <= 1e-9
+        weights[none, lobes] = prior_l[none, lobes]
+    return weights
+
+
+def _sse(basis, nbasis, cluster, offsets, u, v, r, weights):
+    """Plain (RGB) SSE per lumitexel ``(L,)`` with ``weights`` (uncensored samples)."""
+    sel = ft._sel(offsets, None)
+    sse = np.zeros((len(sel), 2))
+    with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
+        pj._sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, np.ascontiguousarray(weights), sse)
+    return sse[:, 0]
+
+
+def _split_samples(offsets, keep):
+    """Offsets of the samples ``keep (S,) bool`` per lumitexel (the rows are ``keep``'s, in order)."""
+    kept = np.concatenate([[0], np.cumsum(keep)])
+    return kept[offsets].astype(np.int64)
+
+
 def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position, sigma: float,
-                    intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, ridge: float = pj.DEFAULT_RIDGE,
+                    intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, ridge=pj.DEFAULT_RIDGE,
                     fine_ridge: float = 1.0, fixed_peak: bool = True, voxels_per_sigma: float = 2.5,
-                    levels: tuple = (1.0,)):
+                    levels: tuple = (1.0,), sample_shot=None, folds: int = 3):
     """Eq. 7 with the lobe weights pooled over the surface (see the module docstring).
 
     Parameters
@@ -240,73 +354,80 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     offsets, u, v, r : the lumitexel samples (:mod:`fitting` layout; r may carry the censored column).
     position : (L, 3) float surface positions.
     sigma : Gaussian width of the surface pooling, in scene units.
-    ridge : ridge of the voxel solves towards the clusters' own weights, and of each lumitexel's
-        diffuse weights towards its pooled ones (relative to the mean diagonal of the normal matrix).
+    ridge : ridge of the pooled solves towards the level before (relative to the mean diagonal
+        of the pooled normal matrix), and of each lumitexel's diffuse weights towards its pooled
+        ones. A sequence: candidates, one chosen per group by leave-shots-out validation (needs
+        ``sample_shot``): how far to trust a few observed highlights depends on the material.
     fine_ridge : ridge of each lumitexel's lobe weights towards its pooled ones (relative).
     fixed_peak : rescale each lumitexel's lobe weights to its cluster's lobe sum.
     voxels_per_sigma : voxel size is ``sigma / voxels_per_sigma`` at each level.
     levels : pooling widths in units of ``sigma``, coarse to fine; before them the whole group
         is pooled. Each level's voxel solves are pulled (``ridge``) to the level before, the
         lumitexels' own solves to the last.
+    sample_shot : (S,) int, the shot of each sample (for the validation); folds : shots are
+        split into this many folds (shot id modulo ``folds``).
 
     Returns
     -------
     weights : (L, B) float32
     sse : (L,) float64, plain (RGB) SSE per lumitexel with its weights (uncensored samples).
+    chosen : (G,) float64, the ridge used for each group.
     """
-    sel = ft._sel(offsets, None)
     u, v, r = ft._arrays(u, v, r)
     basis = np.ascontiguousarray(basis, dtype=np.float64)
     nbasis = np.ascontiguousarray(nbasis, np.int64)
     cluster = np.ascontiguousarray(cluster, np.int32)
-    n_lum, b = len(sel), basis.shape[1]
+    offsets = np.ascontiguousarray(offsets, np.int64)
     prior_l = np.ascontiguousarray(np.asarray(prior, np.float64)[cluster])
     group_l = np.asarray(group, np.int64)[cluster]
-    ata = np.zeros((n_lum, b, b))
-    atb = np.zeros((n_lum, b))
-    with ft.threads_for(ft.sample_count(offsets, sel) * b):
-        pj._normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
-                                    ft.error_matrix(intensity_weight), ata, atb)
+    n_groups = int(np.max(group)) + 1
+    representative = np.array([np.flatnonzero(np.asarray(group) == g)[0] for g in range(n_groups)])
+    candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
+    pyramid = SurfacePyramid(position, group_l, sigma, levels, voxels_per_sigma)
+    ata, atb = _normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
     stack = pj.stack_normal_equations(ata, atb)
-    representative = np.array([np.flatnonzero(np.asarray(group) == g)[0] for g in range(int(np.max(group)) + 1)])
-    # coarse to fine: the whole group, then each sigma of ``levels``; each solve is pulled to
-    # the level before it, so a texel far from every observation inherits the material's
-    # measured lobe rather than its cluster's exponent
-    n_groups = len(representative)
-    group_prior = np.zeros((n_groups, b))
-    np.add.at(group_prior, group_l, prior_l)
-    group_prior /= np.maximum(np.bincount(group_l, minlength=n_groups), 1)[:, None]
-    group_stack = np.zeros((n_groups, stack.shape[1]))
-    np.add.at(group_stack, group_l, stack)
-    previous = _solve_pooled(group_stack, group_prior, representative, nbasis, ridge)
-    prior_at = lambda points, point_group: previous[point_group]  # noqa: E731
-    for scale in levels:
-        level_sigma = sigma * scale
-        voxel = level_sigma / voxels_per_sigma
-        voxel_of, voxel_group, centre = surface_voxels(position, group_l, voxel)
-        summed = np.zeros((len(centre), stack.shape[1]))
-        np.add.at(summed, voxel_of, stack)
-        blur = gaussian_voxel_matrix(centre, voxel_group, level_sigma)
-        coarse = _solve_pooled(blur @ summed, prior_at(centre, voxel_group),
-                               representative[voxel_group], nbasis, ridge)
-        prior_at = (lambda c_, cen_, vg_, vox_: lambda points, point_group: interpolate_voxels(
-            c_, cen_, vg_, points, point_group, vox_))(coarse, centre, voxel_group, voxel)
-    target = np.ascontiguousarray(prior_at(position, group_l))
-    # own solve: the lobe weights are pulled to the neighbourhood's with ``fine_ridge``, the
-    # diffuse ones only with ``ridge`` (albedo detail is measured well by every texel's samples)
-    strength = np.full(b, float(ridge))
-    strength[DIFFUSE_BASES:] = float(fine_ridge)
-    weights = np.zeros((n_lum, b))
-    pj._prior_solve_kernel(ata, atb, cluster, nbasis, target, strength, weights)
-    if fixed_peak:
-        lobes = slice(DIFFUSE_BASES, b)
-        have = weights[:, lobes].sum(axis=1)
-        want = prior_l[:, lobes].sum(axis=1)
-        scale = np.where(have > 1e-9, want / np.maximum(have, 1e-9), 0.0)
-        weights[:, lobes] *= scale[:, None]
-        none = have <= 1e-9
-        weights[none, lobes] = prior_l[none, lobes]
-    sse = np.zeros((n_lum, 2))
-    with ft.threads_for(ft.sample_count(offsets, sel) * b):
-        pj._sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse)
-    return weights.astype(np.float32), sse[:, 0]
+
+    def weights_for(pooled_, ata_, atb_, value):
+        target = pyramid.targets(pooled_, prior_l, representative, nbasis, value)
+        return _own_solve(ata_, atb_, cluster, nbasis, target, prior_l, value, fine_ridge, fixed_peak)
+
+    if len(candidates) > 1 and sample_shot is not None:
+        score = validation_scores(basis, nbasis, cluster, offsets, u, v, r, np.asarray(sample_shot), folds,
+                                  intensity_weight, ata, atb, stack, group_l, n_groups, candidates,
+                                  pyramid, weights_for)
+        chosen = candidates[np.argmin(score, axis=1)]
+    else:
+        chosen = np.full(n_groups, candidates[len(candidates) // 2])
+    weights = np.zeros(atb.shape)
+    pooled = pyramid.pool(stack)
+    for value in np.unique(chosen):
+        mine = chosen[group_l] == value
+        weights[mine] = weights_for(pooled, ata, atb, value)[mine]
+    sse = _sse(basis, nbasis, cluster, offsets, u, v, r, weights)
+    return weights.astype(np.float32), sse, chosen
+
+
+def validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds, intensity_weight,
+                      ata, atb, stack, group_l, n_groups, candidates, pyramid, weights_for) -> np.ndarray:
+    """Held-out SSE per group and candidate ridge, ``(G, n_candidates)``, over shot folds.
+
+    Each fold's samples (shots with ``shot % folds == f``) are removed from the normal
+    equations (subtracted: the equations are sums over samples), the weights solved with each
+    candidate, and scored on the removed samples, as `evaluate` scores held-out photographs.
+    """
+    score = np.zeros((n_groups, len(candidates)))
+    for fold in range(folds):
+        held = (sample_shot % folds) == fold
+        if not held.any() or held.all():
+            continue
+        held_offsets = _split_samples(offsets, held)
+        held_u, held_v, held_r = (np.ascontiguousarray(x[held]) for x in (u, v, r))
+        ata_h, atb_h = _normal_equations(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, intensity_weight)
+        ata_t, atb_t = ata - ata_h, atb - atb_h
+        pooled_t = pyramid.pool(stack - pj.stack_normal_equations(ata_h, atb_h))
+        del ata_h, atb_h
+        for j, value in enumerate(candidates):
+            weights = weights_for(pooled_t, ata_t, atb_t, value)
+            sse = _sse(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, weights)
+            score[:, j] += np.bincount(group_l, weights=sse, minlength=n_groups)
+    return score

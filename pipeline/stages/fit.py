@@ -59,7 +59,7 @@ def run(ctx, config: MaterialFitConfig) -> dict:
     try:
         fit = fit_materials(offsets, arrays["u"], arrays["v"], arrays["r"], np.asarray(arrays["texel"]),
                             config, progress=reporter, position=np.asarray(arrays["position"]),
-                            censored=arrays.get("censored"))
+                            censored=arrays.get("censored"), sample_shot=arrays.get("shot"))
     finally:
         reporter.close()
     out = ctx.output_dir()
@@ -93,4 +93,7 @@ def run(ctx, config: MaterialFitConfig) -> dict:
     ctx.output_file("report.json").write_text(json.dumps(report, indent=1, sort_keys=True))
     log.info("fit: %d clusters, 1-RMS %.4g  C-RMS %.4g  P-RMS %.4g  F-RMS %.4g", figures["clusters"],
              fit.rms_single, fit.rms_clusters, fit.rms_projected, fit.rms_pfa)
+    if fit.pooling_ridge:
+        log.info("fit: surface projection, material group / pooling ridge per cluster: %s",
+                 ", ".join(f"{g}/{r:g}" for g, r in zip(fit.material_group, fit.pooling_ridge)))
     return figures

@@ -89,7 +89,7 @@ def test_surface_pooling_carries_the_lobe_width_to_texels_that_never_saw_it(sigm
     basis, nbasis, prior = sp.group_bases(clusters, group)
     width = basis.shape[1]
     cluster = np.zeros(len(texel), np.int32)
-    weights, sse = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+    weights, sse, _ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                       sigma=sigma, ridge=ridge, levels=levels)
     assert weights.shape == (len(texel), width) and np.all(weights >= 0) and sse.shape == (len(texel),)
     np.testing.assert_allclose(weights[:, 3:].sum(axis=1), 1.0, rtol=1e-5)  # fixed peak
@@ -111,3 +111,26 @@ def test_surface_pooling_carries_the_lobe_width_to_texels_that_never_saw_it(sigm
     # diffuse colour stays per texel (not pooled): recovered albedo within a few percent
     rho_fit = weights[:, :3] * basis[0, [0, 1, 2], [0, 1, 2], 0]
     assert np.median(np.abs(rho_fit / truth[:, :, 0] - 1.0)) < 0.03
+
+
+def test_leave_shots_out_validation_picks_the_ridge_that_predicts_held_out_shots():
+    """The cluster says N = 41, the surface N = 50: a huge pooling ridge keeps the cluster's
+    lobe, a small one follows the observed highlights. Held-out shots are better predicted by
+    the small one, so the validation must choose it (and with one candidate, use it as is)."""
+    texel, position, truth, offsets, u, v, r = _plane_capture()
+    clusters = RED[None]
+    group = sp.material_groups(clusters)
+    basis, nbasis, prior = sp.group_bases(clusters, group)
+    cluster = np.zeros(len(texel), np.int32)
+    shot = np.random.default_rng(1).integers(0, 6, offsets[-1])
+    candidates = (1e-4, 10.0)
+    weights, _, chosen = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+                                            sigma=0.01, ridge=candidates, sample_shot=shot, folds=3)
+    assert chosen.tolist() == [1e-4]
+    alone, _, used = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+                                        sigma=0.01, ridge=1e-4)
+    assert used.tolist() == [1e-4]
+    np.testing.assert_allclose(weights, alone, atol=1e-6)
+    stiff, _, _ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+                                     sigma=0.01, ridge=10.0)
+    assert not np.allclose(stiff, alone, atol=1e-3)  # the two candidates really differ

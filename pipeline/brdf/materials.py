@@ -106,12 +106,13 @@ class MaterialFitConfig:
     surface_ridge: float = 1.0
     """Surface projection: ridge of each texel's own solve towards its neighbourhood's weights
     (relative to its normal matrix; larger = smoother lobes)."""
-    surface_coarse_ridge: tuple[float, ...] = (0.003, 0.01, 0.03)
+    surface_coarse_ridge: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
     """Surface projection: ridge of the pooled (voxel) solves towards the level before, relative
     to the pooled normal matrix (small: a material's highlights lead; large: its clusters' own
     lobes do). Several values: each material takes the one that best predicts held-out shots
-    (``validation_folds``); one value: used as is (blob relighting 0.094 at 0.01, 0.091 at
-    0.003, 0.122 at 0.001, 0.125 at 0.1)."""
+    (``validation_folds``); one value: used as is. On the blob the red plastic takes 0.003, the
+    gold 1 and the blue 0.03 (relighting 0.083; one ridge for all: 0.091 at 0.003, 0.094 at 0.01,
+    0.125 at 0.1)."""
     validation_folds: int = 3
     """Surface projection: shots are split into this many folds (shot id modulo it) to choose
     ``surface_coarse_ridge`` per material: each fold is left out in turn and predicted."""

@@ -357,7 +357,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     ridge : ridge of the pooled solves towards the level before (relative to the mean diagonal
         of the pooled normal matrix), and of each lumitexel's diffuse weights towards its pooled
         ones. A sequence: candidates, one chosen per group by leave-shots-out validation (needs
-        ``sample_shot``): how far to trust a few observed highlights depends on the material.
+        ``sample_shot``; without it, the candidate nearest ``projection.DEFAULT_RIDGE``): how
+        far to trust a few observed highlights depends on the material.
     fine_ridge : ridge of each lumitexel's lobe weights towards its pooled ones (relative).
     fixed_peak : rescale each lumitexel's lobe weights to its cluster's lobe sum.
     voxels_per_sigma : voxel size is ``sigma / voxels_per_sigma`` at each level.
@@ -397,7 +398,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
                                   pyramid, weights_for)
         chosen = candidates[np.argmin(score, axis=1)]
     else:
-        chosen = np.full(n_groups, candidates[len(candidates) // 2])
+        # no shots to validate on: the candidate nearest the projection's usual ridge
+        chosen = np.full(n_groups, candidates[np.argmin(np.abs(np.log(candidates / pj.DEFAULT_RIDGE)))])
     weights = np.zeros(atb.shape)
     pooled = pyramid.pool(stack)
     for value in np.unique(chosen):

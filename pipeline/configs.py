@@ -32,12 +32,15 @@ def field_docs(cls) -> dict[str, str]:
 
 def _parser_for(annotation, default):
     """A function turning a command-line string into the field's type."""
-    if typing.get_origin(annotation) is tuple:  # tuple[float, ...]: comma-separated numbers
+    if typing.get_origin(annotation) is tuple:  # tuple[float, ...]: comma-separated values
+        element = (typing.get_args(annotation) or (str,))[0]
+
         def parse_tuple(text: str):
             try:
-                return tuple(float(x) for x in text.split(","))
+                return tuple(element(x) for x in text.split(","))
             except ValueError:
-                raise argparse.ArgumentTypeError(f"cannot read {text!r} as comma-separated numbers") from None
+                raise argparse.ArgumentTypeError(
+                    f"cannot read {text!r} as comma-separated {element.__name__} values") from None
         return parse_tuple
     hints = typing.get_args(annotation) or (annotation,)
     hints = [h for h in hints if h is not type(None)]

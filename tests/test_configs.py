@@ -31,4 +31,4 @@ def test_defaults_stay_when_options_are_not_given():
 def test_a_bad_tuple_is_an_argument_error(capsys):
     with pytest.raises(SystemExit):
         _parse("--surface-levels", "8,four")
-    assert "comma-separated numbers" in capsys.readouterr().err
+    assert "comma-separated float values" in capsys.readouterr().err

@@ -110,7 +110,7 @@ class MaterialFitConfig:
     """Surface projection: ridge of the pooled (voxel) solves towards the level before, relative
     to the pooled normal matrix (small: a material's highlights lead; large: its clusters' own
     lobes do). Several values: each material takes the one that best predicts held-out shots
-    (``validation_folds``); one value: used as is. On the blob the red plastic takes 0.003, the
+    (``validation_folds``); one value: used as is. On the blob the red plastic takes 0.001, the
     gold 1 and the blue 0.03 (relighting 0.083; one ridge for all: 0.091 at 0.003, 0.094 at 0.01,
     0.125 at 0.1)."""
     validation_folds: int = 3
@@ -272,7 +272,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     censored : (S,) bool, optional: samples whose ``r`` is only a lower bound (clipped
         highlights); None = none
     sample_shot : (S,) int, optional: the shot of each sample, for the surface projection's
-        leave-shots-out choice of its ridge (without it, the middle candidate is used)
+        leave-shots-out choice of its ridge (without it, the candidate nearest 0.01 is used)
 
     Returns
     -------

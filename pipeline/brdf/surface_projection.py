@@ -25,7 +25,11 @@ those clusters, and texture-space windows stop at every UV seam. Hence:
    lumitexel, is the ridge target of the lumitexel's own solve. Where a texel's samples say a
    lot (its highlight was seen) they win; elsewhere its neighbourhood does, and far from every
    observed highlight the material's own measured lobe (the split-recluster's cluster of
-   "unseen" texels is biased towards one end of the material's exponents).
+   "unseen" texels is biased towards one end of the material's exponents). How strongly each
+   level is pulled to the one before (the pooling ridge) is chosen per group among a few
+   candidates by leave-shots-out validation (:func:`_validation_scores`): how far a few
+   observed highlights can be trusted depends on the material (the blob's red plastic takes
+   0.001, its gold 1).
 4. **Fixed peak** (optional, default on): the lobe weights of each texel are rescaled so their
    sum (its lobe peak relative to the group's) equals its cluster's. A texel's samples rarely
    reach its peak, and without that the fit trades peak against width along the tail; a
@@ -306,12 +310,12 @@ def _normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight
     return ata, atb
 
 
-def _own_solve(ata, atb, cluster, nbasis, target, prior_l, ridge, fine_ridge, fixed_peak):
+def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak):
     """Each lumitexel's eq. 7 pulled to its pooled ``target``; then the fixed peak (see module)."""
     b = atb.shape[1]
     # the lobe weights are pulled to the neighbourhood's with ``fine_ridge``, the diffuse ones
-    # only with ``ridge`` (albedo detail is measured well by every texel's samples)
-    strength = np.full(b, float(ridge))
+    # only a little (albedo detail is measured well by every texel's samples)
+    strength = np.full(b, pj.DEFAULT_RIDGE)
     strength[DIFFUSE_BASES:] = float(fine_ridge)
     weights = np.zeros((len(atb), b))
     pj._prior_solve_kernel(ata, atb, cluster, nbasis, np.ascontiguousarray(target), strength, weights)
@@ -355,8 +359,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     position : (L, 3) float surface positions.
     sigma : Gaussian width of the surface pooling, in scene units.
     ridge : ridge of the pooled solves towards the level before (relative to the mean diagonal
-        of the pooled normal matrix), and of each lumitexel's diffuse weights towards its pooled
-        ones. A sequence: candidates, one chosen per group by leave-shots-out validation (needs
+        of the pooled normal matrix). A sequence: candidates, one chosen per group by leave-shots-out validation (needs
         ``sample_shot``; without it, the candidate nearest ``projection.DEFAULT_RIDGE``): how
         far to trust a few observed highlights depends on the material.
     fine_ridge : ridge of each lumitexel's lobe weights towards its pooled ones (relative).
@@ -386,22 +389,26 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
     pyramid = SurfacePyramid(position, group_l, sigma, levels, voxels_per_sigma)
     ata, atb = _normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
-    stack = pj.stack_normal_equations(ata, atb)
 
     def weights_for(pooled_, ata_, atb_, value):
         target = pyramid.targets(pooled_, prior_l, representative, nbasis, value)
-        return _own_solve(ata_, atb_, cluster, nbasis, target, prior_l, value, fine_ridge, fixed_peak)
+        return _own_solve(ata_, atb_, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak)
 
+    # without shots to validate on (or a group the folds say nothing about): the candidate
+    # nearest the projection's usual ridge
+    fallback = candidates[np.argmin(np.abs(np.log(candidates / pj.DEFAULT_RIDGE)))]
+    chosen = np.full(n_groups, fallback)
     if len(candidates) > 1 and sample_shot is not None:
-        score = validation_scores(basis, nbasis, cluster, offsets, u, v, r, np.asarray(sample_shot), folds,
-                                  intensity_weight, ata, atb, stack, group_l, n_groups, candidates,
-                                  pyramid, weights_for)
-        chosen = candidates[np.argmin(score, axis=1)]
-    else:
-        # no shots to validate on: the candidate nearest the projection's usual ridge
-        chosen = np.full(n_groups, candidates[np.argmin(np.abs(np.log(candidates / pj.DEFAULT_RIDGE)))])
+        sample_shot = np.asarray(sample_shot)
+        if len(sample_shot) != offsets[-1] or folds < 2:
+            raise ValueError(f"validation needs one shot per sample ({len(sample_shot)} for {offsets[-1]}) "
+                             f"and at least 2 folds (got {folds})")
+        score = _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds,
+                                   intensity_weight, ata, atb, group_l, n_groups, candidates, pyramid, weights_for)
+        informative = score.max(axis=1) > score.min(axis=1)
+        chosen[informative] = candidates[np.argmin(score[informative], axis=1)]
     weights = np.zeros(atb.shape)
-    pooled = pyramid.pool(stack)
+    pooled = pyramid.pool(pj.stack_normal_equations(ata, atb))
     for value in np.unique(chosen):
         mine = chosen[group_l] == value
         weights[mine] = weights_for(pooled, ata, atb, value)[mine]
@@ -409,13 +416,16 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     return weights.astype(np.float32), sse, chosen
 
 
-def validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds, intensity_weight,
-                      ata, atb, stack, group_l, n_groups, candidates, pyramid, weights_for) -> np.ndarray:
+def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds, intensity_weight,
+                       ata, atb, group_l, n_groups, candidates, pyramid, weights_for) -> np.ndarray:
     """Held-out SSE per group and candidate ridge, ``(G, n_candidates)``, over shot folds.
 
     Each fold's samples (shots with ``shot % folds == f``) are removed from the normal
     equations (subtracted: the equations are sums over samples), the weights solved with each
     candidate, and scored on the removed samples, as `evaluate` scores held-out photographs.
+    (Exact also with censored samples: whether one enters the equations depends on it and the
+    cluster BRDF only.) The training equations overwrite the fold's in place: one extra
+    ``(L, B, B)`` array, not three.
     """
     score = np.zeros((n_groups, len(candidates)))
     for fold in range(folds):
@@ -424,10 +434,10 @@ def validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fol
             continue
         held_offsets = _split_samples(offsets, held)
         held_u, held_v, held_r = (np.ascontiguousarray(x[held]) for x in (u, v, r))
-        ata_h, atb_h = _normal_equations(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, intensity_weight)
-        ata_t, atb_t = ata - ata_h, atb - atb_h
-        pooled_t = pyramid.pool(stack - pj.stack_normal_equations(ata_h, atb_h))
-        del ata_h, atb_h
+        ata_t, atb_t = _normal_equations(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, intensity_weight)
+        np.subtract(ata, ata_t, out=ata_t)  # training = all - held out
+        np.subtract(atb, atb_t, out=atb_t)
+        pooled_t = pyramid.pool(pj.stack_normal_equations(ata_t, atb_t))
         for j, value in enumerate(candidates):
             weights = weights_for(pooled_t, ata_t, atb_t, value)
             sse = _sse(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, weights)

@@ -138,11 +138,13 @@ class LafortuneAsset:
 
         Returns
         -------
-        clusters : (n, 4) int32, index texel ids. A corner on an empty texel (an atlas without
-            index gutters) takes the cluster of the point's own texel, whose weight texture's
-            gutter then supplies the value; ``empty_index`` when that texel is empty too.
+        clusters : (n, 4) int32, index texel ids. A corner on an empty texel takes the cluster
+            of the point's own texel (``empty_index`` when that is empty too) and reads that
+            cluster's weight texture there. Assets of this pipeline have index gutters, so this
+            only matters for other writers' assets whose weight textures carry gutters the
+            index lacks.
         weights : (n, 4, B) float64, each corner's basis weights (from its own cluster's
-            weight texture) times its bilinear factor; 0 at empty corners.
+            weight texture) times its bilinear factor (0 where that texture is 0).
         """
         rows, cols, factors = bilinear_corners(self.index.shape, st)
         clusters = self.index[rows, cols]

@@ -123,7 +123,7 @@ def test_leave_shots_out_validation_picks_the_ridge_that_predicts_held_out_shots
     basis, nbasis, prior = sp.group_bases(clusters, group)
     cluster = np.zeros(len(texel), np.int32)
     shot = np.random.default_rng(1).integers(0, 6, offsets[-1])
-    candidates = (1e-4, 10.0)
+    candidates = (10.0, 1e-4)  # the right one second: an uninformative score would pick the first
     weights, _, chosen = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                             sigma=0.01, ridge=candidates, sample_shot=shot, folds=3)
     assert chosen.tolist() == [1e-4]
@@ -134,3 +134,19 @@ def test_leave_shots_out_validation_picks_the_ridge_that_predicts_held_out_shots
     stiff, _, _ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                      sigma=0.01, ridge=10.0)
     assert not np.allclose(stiff, alone, atol=1e-3)  # the two candidates really differ
+
+
+def test_validation_needs_a_shot_per_sample_and_two_folds():
+    texel, position, truth, offsets, u, v, r = _plane_capture(size=6, seen=2)
+    clusters = RED[None]
+    group = sp.material_groups(clusters)
+    basis, nbasis, prior = sp.group_bases(clusters, group)
+    cluster = np.zeros(len(texel), np.int32)
+    args = (basis, nbasis, prior, group, cluster, offsets, u, v, r, position)
+    with pytest.raises(ValueError, match="one shot per sample"):
+        sp.project_surface(*args, sigma=0.01, ridge=(1e-3, 1.0), sample_shot=np.zeros(3, int))
+    with pytest.raises(ValueError, match="at least 2 folds"):
+        sp.project_surface(*args, sigma=0.01, ridge=(1e-3, 1.0), sample_shot=np.zeros(offsets[-1], int), folds=1)
+    # one shot only: every fold is empty or everything, the scores say nothing: the fallback
+    _, _, chosen = sp.project_surface(*args, sigma=0.01, ridge=(1e-3, 1.0), sample_shot=np.zeros(offsets[-1], int))
+    assert chosen.tolist() == [1e-3]  # the candidate nearest projection.DEFAULT_RIDGE (0.01) in log

@@ -86,9 +86,10 @@ def test_missing_texture_is_named(tmp_path):
 
 
 def test_cluster_boundaries_blend_without_a_seam(tmp_path):
-    """Two clusters with the same BRDF side by side, each weight texture zero outside its own
-    cluster (the contract): the rendering must be uniform across the boundary. Reading only the
-    nearest texel's cluster texture bilinearly would halve the weights along the boundary."""
+    """Two clusters side by side (dark left, bright right), each weight texture zero outside its
+    own cluster (the contract): across the boundary the rendering must ramp monotonically from
+    one BRDF to the other within a texel, never leave [dark, bright]. Reading only the nearest
+    texel's cluster texture bilinearly would halve the weights along the boundary (a dark line)."""
     points = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], dtype=np.float64)
     faces = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
     normals = np.tile([0.0, 0.0, 1.0], (4, 1))
@@ -97,12 +98,18 @@ def test_cluster_boundaries_blend_without_a_seam(tmp_path):
     index[:, 4:] = 1
     weights = [(index == c)[..., None].astype(np.float32) for c in (0, 1)]
     params = np.zeros((2, 1, 3, 4))
-    params[..., 0] = 0.5
+    params[0, ..., 0], params[1, ..., 0] = 0.2, 0.6
     path = write_asset(tmp_path, points, faces, normals, st, None, "vertex", index, 65535, weights, params)
     camera = Camera(64, 64, 60.0, 60.0, 32.0, 32.0, look_at([0, 0, 3.0], [0, 0, 0], up=(0, 1, 0)))
     light = Light("directional", np.ones(3), direction=np.array([0.0, 0.0, 1.0]))
     result = render(path, camera, light, supersampling=1)
-    inside = result.coverage.copy()
-    inside[[0, -1], :] = inside[:, [0, -1]] = False
-    values = result.image[..., 0][inside]
-    np.testing.assert_allclose(values, 0.5, rtol=1e-6)  # irradiance 1 at normal incidence, f = rho_d
+    row = result.coverage.sum(axis=1).argmax()  # a full row across the quad
+    values = result.image[row, result.coverage[row], 0]
+    assert len(values) > 20
+    assert values.min() >= 0.2 - 1e-6 and values.max() <= 0.6 + 1e-6  # irradiance 1: f = rho_d
+    assert np.all(np.diff(values) >= -1e-6)  # dark to bright, no dip at the boundary
+    np.testing.assert_allclose(values[:3], 0.2, rtol=1e-5)
+    np.testing.assert_allclose(values[-3:], 0.6, rtol=1e-5)
+    # the ramp spans one texel: the quad is 2 / 3 * 60 = 40 px wide for 8 texels, 5 px per texel
+    ramp = np.flatnonzero((values > 0.2 + 1e-4) & (values < 0.6 - 1e-4))
+    assert 0 < len(ramp) <= 10

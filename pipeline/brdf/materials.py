@@ -349,9 +349,14 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     if surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_on_surface(
             params, cluster, offsets, u, v, r, position, sample_shot, n_samples, cfg, report, timings, pooling)
-        # a safeguard, not a tuning: group bases that cannot represent the clusters (the pooled
-        # fit far worse than the cluster BRDFs themselves) fall back to the seed's projection
-        surface = not rms_proj > 2.0 * rms_clusters
+        # a safeguard against a broken basis, not a tuning: group bases that cannot represent
+        # the clusters (the pooled fit many times worse than the cluster BRDFs; a near-zero cz
+        # once gave 0.57 against 0.01) fall back to the seed's projection. Judged on held-out
+        # shots when validated. The margin is wide because pooling legitimately costs training
+        # error where it wins on held-out light: blob P-RMS 1.6-2.4x C-RMS at relighting 0.083,
+        # against 0.174 for the cluster BRDFs alone.
+        judged = pooling.get("heldout_rms", rms_proj)
+        surface = not judged > 5.0 * rms_clusters
     if not surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_in_texture(
             params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings)
@@ -381,14 +386,14 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot
                         timings, pooling):
     """Eq. 7 with group bases and surface pooling (:mod:`surface_projection`); no PFA (the
     group bases span diffuse colour and lobe width by construction). Fills ``pooling`` with the
-    group and chosen ridge of every cluster."""
+    group and chosen ridge of every cluster, and the validation's held-out RMS."""
     t = time.perf_counter()
     report("project", 0.0)
     position = np.asarray(position, dtype=np.float64)
     diagonal = float(np.linalg.norm(position.max(axis=0) - position.min(axis=0))) if len(position) else 1.0
     group = sp.material_groups(params)
     basis, nbasis, prior = sp.group_bases(params, group, cfg.lobe_width_delta, cfg.lobe_widths)
-    weights, sse, chosen = sp.project_surface(
+    weights, sse, chosen, heldout_sse = sp.project_surface(
         basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
         cfg.surface_sigma * max(diagonal, 1e-12), cfg.intensity_weight, cfg.surface_coarse_ridge,
         cfg.surface_ridge, cfg.fixed_peak, levels=cfg.surface_levels, sample_shot=sample_shot,
@@ -396,6 +401,8 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot
     pooling["group"] = [int(g) for g in group]
     pooling["ridge"] = [float(chosen[g]) for g in group]
     rms_proj = ft.rms_of(sse.sum(), n_samples)
+    if heldout_sse is not None:  # every sample predicted once, from the folds without it
+        pooling["heldout_rms"] = ft.rms_of(heldout_sse, n_samples)
     ones = np.ones((len(cluster), 1), np.float32)
     rms_clusters, _ = _rms(params[:, None], ones, cluster, offsets, u, v, r, n_samples)
     timings["project"] = time.perf_counter() - t

@@ -376,6 +376,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     weights : (L, B) float32
     sse : (L,) float64, plain (RGB) SSE per lumitexel with its weights (uncensored samples).
     chosen : (G,) float64, the ridge used for each group.
+    heldout_sse : float or None, the validation's SSE with the chosen ridges, every sample
+        predicted from the folds that do not hold it (None without validation).
     """
     u, v, r = ft._arrays(u, v, r)
     basis = np.ascontiguousarray(basis, dtype=np.float64)
@@ -396,8 +398,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
 
     # without shots to validate on (or a group the folds say nothing about): the candidate
     # nearest the projection's usual ridge
-    fallback = candidates[np.argmin(np.abs(np.log(candidates / pj.DEFAULT_RIDGE)))]
-    chosen = np.full(n_groups, fallback)
+    pick = np.full(n_groups, np.argmin(np.abs(np.log(candidates / pj.DEFAULT_RIDGE))))
+    heldout_sse = None
     if len(candidates) > 1 and sample_shot is not None:
         sample_shot = np.asarray(sample_shot)
         if len(sample_shot) != offsets[-1] or folds < 2:
@@ -406,14 +408,17 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         score = _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds,
                                    intensity_weight, ata, atb, group_l, n_groups, candidates, pyramid, weights_for)
         informative = score.max(axis=1) > score.min(axis=1)
-        chosen[informative] = candidates[np.argmin(score[informative], axis=1)]
+        pick[informative] = np.argmin(score[informative], axis=1)
+        if informative.any():  # else every sample sat in one fold: nothing was predicted
+            heldout_sse = float(score[np.arange(n_groups), pick].sum())
+    chosen = candidates[pick]
     weights = np.zeros(atb.shape)
     pooled = pyramid.pool(pj.stack_normal_equations(ata, atb))
     for value in np.unique(chosen):
         mine = chosen[group_l] == value
         weights[mine] = weights_for(pooled, ata, atb, value)[mine]
     sse = _sse(basis, nbasis, cluster, offsets, u, v, r, weights)
-    return weights.astype(np.float32), sse, chosen
+    return weights.astype(np.float32), sse, chosen, heldout_sse
 
 
 def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds, intensity_weight,

@@ -89,7 +89,7 @@ def test_surface_pooling_carries_the_lobe_width_to_texels_that_never_saw_it(sigm
     basis, nbasis, prior = sp.group_bases(clusters, group)
     width = basis.shape[1]
     cluster = np.zeros(len(texel), np.int32)
-    weights, sse, _ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+    weights, sse, _, _ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                       sigma=sigma, ridge=ridge, levels=levels)
     assert weights.shape == (len(texel), width) and np.all(weights >= 0) and sse.shape == (len(texel),)
     np.testing.assert_allclose(weights[:, 3:].sum(axis=1), 1.0, rtol=1e-5)  # fixed peak
@@ -124,14 +124,15 @@ def test_leave_shots_out_validation_picks_the_ridge_that_predicts_held_out_shots
     cluster = np.zeros(len(texel), np.int32)
     shot = np.random.default_rng(1).integers(0, 6, offsets[-1])
     candidates = (10.0, 1e-4)  # the right one second: an uninformative score would pick the first
-    weights, _, chosen = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+    weights, _, chosen, heldout = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                             sigma=0.01, ridge=candidates, sample_shot=shot, folds=3)
     assert chosen.tolist() == [1e-4]
-    alone, _, used = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+    alone, _, used, none = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                         sigma=0.01, ridge=1e-4)
-    assert used.tolist() == [1e-4]
+    assert used.tolist() == [1e-4] and none is None  # one candidate: no validation
+    assert heldout > 0
     np.testing.assert_allclose(weights, alone, atol=1e-6)
-    stiff, _, _ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
+    stiff, _, _, _ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                      sigma=0.01, ridge=10.0)
     assert not np.allclose(stiff, alone, atol=1e-3)  # the two candidates really differ
 
@@ -148,5 +149,6 @@ def test_validation_needs_a_shot_per_sample_and_two_folds():
     with pytest.raises(ValueError, match="at least 2 folds"):
         sp.project_surface(*args, sigma=0.01, ridge=(1e-3, 1.0), sample_shot=np.zeros(offsets[-1], int), folds=1)
     # one shot only: every fold is empty or everything, the scores say nothing: the fallback
-    _, _, chosen = sp.project_surface(*args, sigma=0.01, ridge=(1e-3, 1.0), sample_shot=np.zeros(offsets[-1], int))
+    _, _, chosen, heldout = sp.project_surface(*args, sigma=0.01, ridge=(1e-3, 1.0), sample_shot=np.zeros(offsets[-1], int))
     assert chosen.tolist() == [1e-3]  # the candidate nearest projection.DEFAULT_RIDGE (0.01) in log
+    assert heldout is None

@@ -15,7 +15,7 @@ from pipeline.cli import main
 
 pytestmark = pytest.mark.e2e
 
-#: Blob: a regression guard at the measured 0.083 (surface projection; 0.220 before it). The
+#: Blob: a regression guard at the measured 0.085 (surface projection; 0.220 before it). The
 #: product target 0.06 is not met yet: see README.
 BLOB_BOUND = 0.10
 #: Ball: the product target, with |M| = 1 given as the seed requires (one material).

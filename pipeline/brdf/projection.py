@@ -379,6 +379,38 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
             sse[li, 1] = e1
 
 
+def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
+                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT):
+    """Eq. 7's normal equations of every lumitexel in its cluster's basis.
+
+    Parameters
+    ----------
+    basis : (C, B, 3, P) float64; nbasis : (C,) int64; cluster : (L,) int32 (contiguous).
+    offsets, u, v, r : the lumitexel samples (:mod:`fitting` layout).
+
+    Returns
+    -------
+    ata : (L, B, B) float64; atb : (L, B) float64.
+    """
+    sel = ft._sel(offsets, None)
+    bmax = basis.shape[1]
+    ata = np.zeros((len(sel), bmax, bmax))
+    atb = np.zeros((len(sel), bmax))
+    with ft.threads_for(ft.sample_count(offsets, sel) * bmax):
+        _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
+                                 ft.error_matrix(intensity_weight), ata, atb)
+    return ata, atb
+
+
+def lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights) -> np.ndarray:
+    """``(L, 2)`` plain SSE per lumitexel with ``weights (L, B)`` / with basis slot 0 alone."""
+    sel = ft._sel(offsets, None)
+    sse = np.zeros((len(sel), 2))
+    with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
+        _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, np.ascontiguousarray(weights), sse)
+    return sse
+
+
 def texel_neighbours(texel, radius: int):
     """Texels within a ``(2 radius + 1)^2`` window of every lumitexel's texel, and Gaussian weights.
 
@@ -431,22 +463,16 @@ def project_pooled(basis, nbasis, cluster, offsets, u, v, r, neighbours, neighbo
     sse : (L, 2) float64 as in :func:`project` (plain SSE with the weights / with slot 0 alone).
     """
     ridge = DEFAULT_RIDGE if ridge is None else ridge
-    sel = ft._sel(offsets, None)
     u, v, r = ft._arrays(u, v, r)
-    n_sel, bmax = len(sel), basis.shape[1]
     basis = np.ascontiguousarray(basis, dtype=np.float64)
     nbasis = np.ascontiguousarray(nbasis, np.int64)
     cluster = np.ascontiguousarray(cluster, np.int32)
-    ata = np.zeros((n_sel, bmax, bmax))
-    atb = np.zeros((n_sel, bmax))
-    weights = np.zeros((n_sel, bmax))
-    sse = np.zeros((n_sel, 2))
-    with ft.threads_for(ft.sample_count(offsets, sel) * bmax):
-        _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
-                                 ft.error_matrix(intensity_weight), ata, atb)
+    ata, atb = normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
+    weights = np.zeros(atb.shape)
+    with ft.threads_for(ft.sample_count(offsets, None) * basis.shape[1]):
         _pooled_solve_kernel(ata, atb, cluster, nbasis, np.ascontiguousarray(neighbours, np.int64),
                              np.ascontiguousarray(neighbour_weights, np.float64), float(ridge), weights)
-        _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse)
+    sse = lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights)
     return weights.astype(np.float32), sse
 
 
@@ -689,19 +715,14 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
     weights : (L, B) float32; sse : (L, 2) float64 as in :func:`project`.
     """
     ridge = DEFAULT_RIDGE if ridge is None else ridge
-    sel = ft._sel(offsets, None)
     u, v, r = ft._arrays(u, v, r)
-    n_sel, bmax = len(sel), basis.shape[1]
+    n_sel, bmax = len(offsets) - 1, basis.shape[1]
     basis = np.ascontiguousarray(basis, dtype=np.float64)
     nbasis = np.ascontiguousarray(nbasis, np.int64)
     cluster = np.ascontiguousarray(cluster, np.int32)
-    ata = np.zeros((n_sel, bmax, bmax))
-    atb = np.zeros((n_sel, bmax))
-    sse = np.zeros((n_sel, 2))
     n_c = basis.shape[0]
-    with ft.threads_for(ft.sample_count(offsets, sel) * bmax):
-        _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
-                                 ft.error_matrix(intensity_weight), ata, atb)
+    ata, atb = normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
+    with ft.threads_for(ft.sample_count(offsets, None) * bmax):
         if prior_weights is None:
             prior = np.zeros((n_sel, bmax))
             prior[:, 0] = 1.0
@@ -725,5 +746,5 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
         weights = np.zeros((n_sel, bmax))
         _prior_solve_kernel(ata_f, atb_f, cluster, nbasis, np.ascontiguousarray(prior), np.full(bmax, float(fr)),
                             weights)
-        _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse)
+    sse = lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights)
     return weights.astype(np.float32), sse

@@ -298,18 +298,6 @@ def _solve_pooled(stack, prior, cluster, nbasis, ridge: float) -> np.ndarray:
     return out
 
 
-def _normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight):
-    """Per-lumitexel normal equations of eq. 7, ``ata (L, B, B)``, ``atb (L, B)``."""
-    sel = ft._sel(offsets, None)
-    b = basis.shape[1]
-    ata = np.zeros((len(sel), b, b))
-    atb = np.zeros((len(sel), b))
-    with ft.threads_for(ft.sample_count(offsets, sel) * b):
-        pj._normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
-                                    ft.error_matrix(intensity_weight), ata, atb)
-    return ata, atb
-
-
 def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak):
     """Each lumitexel's eq. 7 pulled to its pooled ``target``; then the fixed peak (see module)."""
     b = atb.shape[1]
@@ -328,15 +316,6 @@ def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_pea
         none = have <= 1e-9
         weights[none, lobes] = prior_l[none, lobes]
     return weights
-
-
-def _sse(basis, nbasis, cluster, offsets, u, v, r, weights):
-    """Plain (RGB) SSE per lumitexel ``(L,)`` with ``weights`` (uncensored samples)."""
-    sel = ft._sel(offsets, None)
-    sse = np.zeros((len(sel), 2))
-    with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
-        pj._sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, np.ascontiguousarray(weights), sse)
-    return sse[:, 0]
 
 
 def _split_samples(offsets, keep):
@@ -390,7 +369,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     representative = np.array([np.flatnonzero(np.asarray(group) == g)[0] for g in range(n_groups)])
     candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
     pyramid = SurfacePyramid(position, group_l, sigma, levels, voxels_per_sigma)
-    ata, atb = _normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
+    ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
 
     def weights_for(pooled_, ata_, atb_, value):
         target = pyramid.targets(pooled_, prior_l, representative, nbasis, value)
@@ -417,7 +396,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     for value in np.unique(chosen):
         mine = chosen[group_l] == value
         weights[mine] = weights_for(pooled, ata, atb, value)[mine]
-    sse = _sse(basis, nbasis, cluster, offsets, u, v, r, weights)
+    sse = pj.lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights)[:, 0]
     return weights.astype(np.float32), sse, chosen, heldout_sse
 
 
@@ -439,12 +418,13 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
             continue
         held_offsets = _split_samples(offsets, held)
         held_u, held_v, held_r = (np.ascontiguousarray(x[held]) for x in (u, v, r))
-        ata_t, atb_t = _normal_equations(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, intensity_weight)
+        ata_t, atb_t = pj.normal_equations(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r,
+                                           intensity_weight)
         np.subtract(ata, ata_t, out=ata_t)  # training = all - held out
         np.subtract(atb, atb_t, out=atb_t)
         pooled_t = pyramid.pool(pj.stack_normal_equations(ata_t, atb_t))
         for j, value in enumerate(candidates):
             weights = weights_for(pooled_t, ata_t, atb_t, value)
-            sse = _sse(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, weights)
+            sse = pj.lumitexel_sse(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, weights)[:, 0]
             score[:, j] += np.bincount(group_l, weights=sse, minlength=n_groups)
     return score

@@ -104,15 +104,12 @@ class LafortuneAsset:
         Returns
         -------
         cluster : (n,) int32, nearest index texel (``empty_index`` off the atlas).
-        weights : (n, B) float64, bilinear lookup in the cluster's weight texture (0 where empty).
+        weights : (n, B) float64, the share of that cluster in :meth:`blend` (its bilinear weights
+            where the 2x2 texels are its own; 0 where empty).
         """
         cluster = lookup_nearest(self.index, st)
-        weights = np.zeros((len(st), self.basis_count))
-        for c in np.unique(cluster):
-            if 0 <= c < self.cluster_count:
-                sel = cluster == c
-                weights[sel] = lookup_bilinear(self.weights[c], st[sel])
-        return cluster, weights
+        corner_clusters, corner_weights = self.blend(st)
+        return cluster, np.einsum("nk,nkb->nb", corner_clusters == cluster[:, None], corner_weights)
 
     def brdf(self, surface, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """BRDF values at hit points: the renderer's "BRDF callable".

@@ -30,8 +30,9 @@ those clusters, and texture-space windows stop at every UV seam. Hence:
    candidates by leave-shots-out validation (:func:`_validation_scores`): how far a few
    observed highlights can be trusted depends on the material (the blob's red plastic takes
    0.001, its gold 1).
-4. **Fixed peak** (optional, default on): the lobe weights of each texel are rescaled so their
-   sum (its lobe peak relative to the group's) equals its cluster's. A texel's samples rarely
+4. **Fixed peak** (optional, default on): every solve (pooled and per texel) holds the sum of
+   the lobe weights (the lobe peak relative to the group's) to its cluster's, as a constraint
+   of the least-squares problem, so the width (the mix) follows the samples. A texel's samples rarely
    reach its peak, and without that the fit trades peak against width along the tail; a
    material's peak is measured well by the many texels of the cluster. This is the blob's
    truth (peak fixed per material, N varies) and the usual case of real materials whose
@@ -44,6 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sparse
+from numba import njit, prange
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -250,7 +252,8 @@ class SurfacePyramid:
         """
         return [self.group_sum @ stack] + [blur @ (aggregate @ stack) for aggregate, blur, _, _ in self.levels]
 
-    def targets(self, pooled, prior_of_lumitexel, representative, nbasis, ridge: float) -> np.ndarray:
+    def targets(self, pooled, prior_of_lumitexel, representative, nbasis, ridge: float,
+                fixed_peak: bool = True) -> np.ndarray:
         """Pooled weights at every lumitexel, coarse to fine, each solve pulled to the one before.
 
         Parameters
@@ -264,16 +267,16 @@ class SurfacePyramid:
         """
         counts = np.maximum(np.bincount(self.group, minlength=self.n_groups), 1)[:, None]
         group_prior = (self.group_sum @ prior_of_lumitexel) / counts
-        weights = _solve_pooled(pooled[0], group_prior, representative, nbasis, ridge)
+        weights = _solve_pooled(pooled[0], group_prior, representative, nbasis, ridge, fixed_peak)
         for level_pooled, (_, _, voxel_group, link) in zip(pooled[1:], self.levels):
             prior = weights[voxel_group] if link is None else link @ weights
-            weights = _solve_pooled(level_pooled, prior, representative[voxel_group], nbasis, ridge)
+            weights = _solve_pooled(level_pooled, prior, representative[voxel_group], nbasis, ridge, fixed_peak)
         if self.to_lumitexels is None:
             return weights[self.group]
         return self.to_lumitexels @ weights
 
 
-def _solve_pooled(stack, prior, cluster, nbasis, ridge: float) -> np.ndarray:
+def _solve_pooled(stack, prior, cluster, nbasis, ridge: float, fixed_peak: bool = True) -> np.ndarray:
     """Solve pooled normal equations, pulled towards ``prior`` by a ridge relative to their mean
     diagonal (see :func:`projection.ridge_nnls`).
 
@@ -293,28 +296,101 @@ def _solve_pooled(stack, prior, cluster, nbasis, ridge: float) -> np.ndarray:
     """
     a, rhs = pj.unstack_normal_equations(np.asarray(stack, dtype=np.float64))
     out = np.zeros(rhs.shape)
-    pj._prior_solve_kernel(a, rhs, np.ascontiguousarray(cluster, np.int32), nbasis,
-                           np.ascontiguousarray(prior, dtype=np.float64), np.full(rhs.shape[1], float(ridge)), out)
+    cluster = np.ascontiguousarray(cluster, np.int32)
+    prior = np.ascontiguousarray(prior, dtype=np.float64)
+    strength = np.full(rhs.shape[1], float(ridge))
+    if not fixed_peak:
+        pj._prior_solve_kernel(a, rhs, cluster, nbasis, prior, strength, out)
+        return out
+    # the lobe sum (peak) stays the prior's: a pooled solve with a free peak trades it against
+    # the width along the tails, as a texel's does (see :func:`_own_solve`)
+    want = np.ascontiguousarray(prior[:, DIFFUSE_BASES:].sum(axis=1))
+    _fixed_sum_kernel(a, rhs, cluster, nbasis, prior, strength, DIFFUSE_BASES, want, PEAK_PENALTY, out)
     return out
 
 
+#: weight of the fixed-peak constraint ``sum(lobe weights) = peak`` against the lumitexel's data
+#: (times its mean normal-matrix diagonal): a penalty large enough to hold the sum to ~1e-4.
+PEAK_PENALTY = 1e4
+
+
+@njit(parallel=True, cache=True)
+def _fixed_sum_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, first_lobe, lobe_sum, penalty, out):
+    """NNLS per lumitexel with a ridge towards ``prior (L, B)`` (relative, as
+    :func:`projection.ridge_nnls`) and the lobe weights ``first_lobe:`` held to sum
+    ``lobe_sum (L,)`` by a quadratic penalty ``penalty`` (relative to the same mean diagonal)."""
+    n_sel, bmax = atb_all.shape
+    nb = min(512, max(n_sel, 1))
+    for blk in prange(nb):
+        ata = np.zeros((bmax, bmax))
+        atb = np.zeros(bmax)
+        x, z, w, b = np.zeros(bmax), np.zeros(bmax), np.zeros(bmax), np.zeros(bmax)
+        a = np.zeros((bmax, bmax))
+        passive = np.zeros(bmax, np.bool_)
+        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
+            m = nbasis[cluster[li]]
+            trace = 0.0
+            for j in range(m):
+                atb[j] = atb_all[li, j]
+                trace += ata_all[li, j, j]
+                for i in range(m):
+                    ata[j, i] = ata_all[li, j, i]
+            for j in range(bmax):
+                out[li, j] = 0.0
+            if trace <= 0.0:
+                for j in range(m):
+                    out[li, j] = prior[li, j]
+                continue
+            for j in range(m):
+                reg = trace * (ridge[j] / m)
+                ata[j, j] += reg
+                atb[j] += reg * prior[li, j]
+            hold = trace * (penalty / m)
+            for j in range(first_lobe, m):
+                atb[j] += hold * lobe_sum[li]
+                for i in range(first_lobe, m):
+                    ata[j, i] += hold
+            pj.nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+            for j in range(m):
+                out[li, j] = x[j]
+
+
 def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak):
-    """Each lumitexel's eq. 7 pulled to its pooled ``target``; then the fixed peak (see module)."""
+    """Each lumitexel's eq. 7 pulled to its pooled ``target``, with the fixed peak (see module)
+    as a constraint of the solve.
+
+    (The peak was once fixed by rescaling the solved lobe weights afterwards. A texel's samples
+    rarely reach its peak, so the free solve trades peak against width along the tail, and the
+    rescale then broke the fit of the very samples that had been seen: the blob's gold texels
+    with a sample in their highlight fitted those samples 10-17 % low, against 1 % for the truth.)
+    """
     b = atb.shape[1]
     # the lobe weights are pulled to the neighbourhood's with ``fine_ridge``, the diffuse ones
     # only a little (albedo detail is measured well by every texel's samples)
     strength = np.full(b, pj.DEFAULT_RIDGE)
     strength[DIFFUSE_BASES:] = float(fine_ridge)
     weights = np.zeros((len(atb), b))
-    pj._prior_solve_kernel(ata, atb, cluster, nbasis, np.ascontiguousarray(target), strength, weights)
-    if fixed_peak:
-        lobes = slice(DIFFUSE_BASES, b)
-        have = weights[:, lobes].sum(axis=1)
-        want = prior_l[:, lobes].sum(axis=1)
-        scale = np.where(have > 1e-9, want / np.maximum(have, 1e-9), 0.0)
-        weights[:, lobes] *= scale[:, None]
-        none = have <= 1e-9
-        weights[none, lobes] = prior_l[none, lobes]
+    target = np.ascontiguousarray(target, dtype=np.float64)
+    if not fixed_peak:
+        pj._prior_solve_kernel(ata, atb, cluster, nbasis, target, strength, weights)
+        return weights
+    lobes = slice(DIFFUSE_BASES, b)
+    want = np.ascontiguousarray(prior_l[:, lobes].sum(axis=1))
+    # the pooled target's lobe mix at the fixed peak: where the texel says nothing, the ridge
+    # keeps that mix (a plain ridge would shift every lobe weight by the same amount instead,
+    # towards the widest and the narrowest lobes)
+    pooled_sum = target[:, lobes].sum(axis=1)
+    target = target.copy()
+    target[:, lobes] *= np.where(pooled_sum > 1e-9, want / np.maximum(pooled_sum, 1e-9), 0.0)[:, None]
+    empty = pooled_sum <= 1e-9
+    target[empty, lobes] = prior_l[empty, lobes]
+    _fixed_sum_kernel(ata, atb, cluster, nbasis, target, strength, DIFFUSE_BASES, want, PEAK_PENALTY, weights)
+    # the penalty holds the sum to ~1e-4: make it exact
+    have = weights[:, lobes].sum(axis=1)
+    scale = np.where(have > 1e-9, want / np.maximum(have, 1e-9), 0.0)
+    weights[:, lobes] *= scale[:, None]
+    none = have <= 1e-9
+    weights[none, lobes] = prior_l[none, lobes]
     return weights
 
 
@@ -342,7 +418,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         ``sample_shot``; without it, the candidate nearest ``projection.DEFAULT_RIDGE``): how
         far to trust a few observed highlights depends on the material.
     fine_ridge : ridge of each lumitexel's lobe weights towards its pooled ones (relative).
-    fixed_peak : rescale each lumitexel's lobe weights to its cluster's lobe sum.
+    fixed_peak : hold each solve's lobe-weight sum to its cluster's (pooled: the prior's).
     voxels_per_sigma : voxel size is ``sigma / voxels_per_sigma`` at each level.
     levels : pooling widths in units of ``sigma``, coarse to fine; before them the whole group
         is pooled. Each level's voxel solves are pulled (``ridge``) to the level before, the
@@ -372,7 +448,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
 
     def weights_for(pooled_, ata_, atb_, value):
-        target = pyramid.targets(pooled_, prior_l, representative, nbasis, value)
+        target = pyramid.targets(pooled_, prior_l, representative, nbasis, value, fixed_peak)
         return _own_solve(ata_, atb_, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak)
 
     # without shots to validate on (or a group the folds say nothing about): the candidate

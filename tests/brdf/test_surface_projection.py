@@ -152,3 +152,34 @@ def test_validation_needs_a_shot_per_sample_and_two_folds():
     _, _, chosen, heldout = sp.project_surface(*args, sigma=0.01, ridge=(1e-3, 1.0), sample_shot=np.zeros(offsets[-1], int))
     assert chosen.tolist() == [1e-3]  # the candidate nearest projection.DEFAULT_RIDGE (0.01) in log
     assert heldout is None
+
+
+def test_fixed_peak_is_a_constraint_of_the_solve_so_a_seen_tail_is_fitted():
+    """One texel of gold at N = 95 seen only in its tail (8-20 degrees from the mirror), its
+    pooled target at N = 60: the lobe weights keep the cluster's peak (their sum) and follow
+    the seen samples. Rescaling a free solve to the peak afterwards (the former rule) misses
+    them here by 62 % (the free solve trades peak against width along a tail)."""
+    from pipeline.brdf import projection as pj
+    clusters = np.stack([_with_exponent(GOLD, 60.0), _with_exponent(GOLD, 120.0)])
+    basis, nbasis, prior = sp.group_bases(clusters, np.array([0, 0]), delta=0.1)
+    truth = _with_exponent(GOLD, 95.0)
+    rng = np.random.default_rng(3)
+    u = sy._hemisphere(rng, 4000)
+    mirror = u * [-1.0, -1.0, 1.0]
+    v = sy._around(rng, mirror, 0.35)
+    angle = np.degrees(np.arccos(np.clip(np.sum(v * mirror, axis=1), -1, 1)))
+    keep = (angle > 8) & (angle < 20) & (u[:, 2] > 0.3) & (v[:, 2] > 0.3)
+    u, v = u[keep][:12], v[keep][:12]
+    r = lf.evaluate(truth, u, v) * u[:, 2:3]
+    cluster = np.array([0], np.int32)
+    ata, atb = pj.normal_equations(basis, nbasis, cluster, np.array([0, len(u)], np.int64), u, v, r)
+    target = prior[[0]]  # the N = 60 cluster's weights
+
+    def misfit(weights):  # relative L1 of the red channel over the seen samples
+        f = sum(weights[j] * lf.evaluate(basis[0, j], u, v) for j in range(nbasis[0]))[:, 0] * u[:, 2]
+        return np.abs(f - r[:, 0]).sum() / r[:, 0].sum()
+
+    weights = sp._own_solve(ata, atb, cluster, nbasis, target, prior[[0]], 0.1, True)
+    np.testing.assert_allclose(weights[0, 3:].sum(), prior[0, 3:].sum(), rtol=1e-9)
+    assert misfit(target[0]) > 0.5  # what a texel that saw nothing keeps
+    assert misfit(weights[0]) < 0.15  # measured 0.11

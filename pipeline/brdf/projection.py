@@ -155,18 +155,31 @@ def nnls_batch(a, b) -> np.ndarray:
 
 # --------------------------------------------------------------------------- projection
 @njit(cache=True, fastmath=False)
-def _censored_target(vals, r0, r1, r2):
+def _censored_target(vals, r0, r1, r2, reference, m):
     """Eq. 7 target of a censored sample (its ``r`` a lower bound; see :mod:`fitting`).
 
     The projection is linear least squares, so the one-sided residual is linearised at the
-    cluster BRDF (basis slot 0, ``vals[0]``): the sample enters the normal equations only when
-    that BRDF under-predicts the bound in some channel, with target ``max(bound, slot-0
-    prediction)`` per channel - an under-predicted channel is pulled up to the bound, an
-    over-predicted one is held at the cluster's value (no pull down from a mere lower bound).
-    Returns ``(t0, t1, t2, keep)``.
+    cluster BRDF, ``sum_j reference[j] vals[j]`` (``reference (B,)``: its weights in the basis,
+    slot 0 alone where the basis starts with the cluster BRDF): the sample enters the normal
+    equations only when that BRDF under-predicts the bound in some channel, with target
+    ``max(bound, its prediction)`` per channel - an under-predicted channel is pulled up to the
+    bound, an over-predicted one is held at the cluster's value (no pull down from a mere lower
+    bound). Returns ``(t0, t1, t2, keep)``.
     """
-    keep = vals[0, 0] < r0 or vals[0, 1] < r1 or vals[0, 2] < r2
-    return max(r0, vals[0, 0]), max(r1, vals[0, 1]), max(r2, vals[0, 2]), keep
+    p0, p1, p2 = 0.0, 0.0, 0.0
+    for j in range(m):
+        p0 += reference[j] * vals[j, 0]
+        p1 += reference[j] * vals[j, 1]
+        p2 += reference[j] * vals[j, 2]
+    keep = p0 < r0 or p1 < r1 or p2 < r2
+    return max(r0, p0), max(r1, p1), max(r2, p2), keep
+
+
+def _slot_zero_reference(n_clusters: int, bmax: int) -> np.ndarray:
+    """``(C, B)`` reference weights of bases that start with the cluster BRDF: 1 on slot 0."""
+    reference = np.zeros((n_clusters, bmax))
+    reference[:, 0] = 1.0
+    return reference
 
 
 @njit(cache=True, fastmath=False)
@@ -237,7 +250,7 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
                         vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
                 cens = ft._censored(r, s)
                 if cens:
-                    r0, r1, r2, keep = _censored_target(vals, r0, r1, r2)
+                    r0, r1, r2, keep = _censored_target(vals, r0, r1, r2, own, m)
                     if not keep:
                         continue
                 else:
@@ -274,8 +287,9 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ata_all, atb_all):
-    """M-weighted normal equations ``ata_all (n_sel, B, B)``, ``atb_all (n_sel, B)`` per lumitexel."""
+def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, reference, ata_all, atb_all):
+    """M-weighted normal equations ``ata_all (n_sel, B, B)``, ``atb_all (n_sel, B)`` per lumitexel
+    (censored samples linearised at ``reference (C, B)``, see :func:`_censored_target`)."""
     bmax = basis.shape[1]
     n_sel = sel.shape[0]
     nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
@@ -294,7 +308,7 @@ def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat,
                         vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
                 r0, r1, r2 = r[s, 0], r[s, 1], r[s, 2]
                 if ft._censored(r, s):
-                    r0, r1, r2, keep = _censored_target(vals, float(r0), float(r1), float(r2))
+                    r0, r1, r2, keep = _censored_target(vals, float(r0), float(r1), float(r2), reference[k], m)
                     if not keep:
                         continue
                 for j in range(m):
@@ -380,13 +394,15 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
 
 
 def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
-                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT):
+                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, reference=None):
     """Eq. 7's normal equations of every lumitexel in its cluster's basis.
 
     Parameters
     ----------
     basis : (C, B, 3, P) float64; nbasis : (C,) int64; cluster : (L,) int32 (contiguous).
     offsets, u, v, r : the lumitexel samples (:mod:`fitting` layout).
+    reference : (C, B) float, each cluster's BRDF as weights of its basis, where censored
+        samples are linearised (:func:`_censored_target`); None: basis slot 0 is the cluster BRDF.
 
     Returns
     -------
@@ -397,8 +413,10 @@ def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
     ata = np.zeros((len(sel), bmax, bmax))
     atb = np.zeros((len(sel), bmax))
     with ft.threads_for(ft.sample_count(offsets, sel) * bmax):
+        reference = (_slot_zero_reference(basis.shape[0], bmax) if reference is None
+                     else np.ascontiguousarray(reference, dtype=np.float64))
         _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
-                                 ft.error_matrix(intensity_weight), ata, atb)
+                                 ft.error_matrix(intensity_weight), reference, ata, atb)
     return ata, atb
 
 

@@ -445,7 +445,9 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     representative = np.array([np.flatnonzero(np.asarray(group) == g)[0] for g in range(n_groups)])
     candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
     pyramid = SurfacePyramid(position, group_l, sigma, levels, voxels_per_sigma)
-    ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
+    # censored samples are linearised at each cluster's own BRDF (slot 0 here is a diffuse basis)
+    reference = np.asarray(prior, dtype=np.float64)
+    ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, reference)
 
     def weights_for(pooled_, ata_, atb_, value):
         target = pyramid.targets(pooled_, prior_l, representative, nbasis, value, fixed_peak)
@@ -461,7 +463,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
             raise ValueError(f"validation needs one shot per sample ({len(sample_shot)} for {offsets[-1]}) "
                              f"and at least 2 folds (got {folds})")
         score = _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds,
-                                   intensity_weight, ata, atb, group_l, n_groups, candidates, pyramid, weights_for)
+                                   intensity_weight, ata, atb, group_l, n_groups, candidates, pyramid, weights_for,
+                                   reference)
         informative = score.max(axis=1) > score.min(axis=1)
         pick[informative] = np.argmin(score[informative], axis=1)
         if informative.any():  # else every sample sat in one fold: nothing was predicted
@@ -477,7 +480,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
 
 
 def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds, intensity_weight,
-                       ata, atb, group_l, n_groups, candidates, pyramid, weights_for) -> np.ndarray:
+                       ata, atb, group_l, n_groups, candidates, pyramid, weights_for, reference) -> np.ndarray:
     """Held-out SSE per group and candidate ridge, ``(G, n_candidates)``, over shot folds.
 
     Each fold's samples (shots with ``shot % folds == f``) are removed from the normal
@@ -495,7 +498,7 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
         held_offsets = _split_samples(offsets, held)
         held_u, held_v, held_r = (np.ascontiguousarray(x[held]) for x in (u, v, r))
         ata_t, atb_t = pj.normal_equations(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r,
-                                           intensity_weight)
+                                           intensity_weight, reference)
         np.subtract(ata, ata_t, out=ata_t)  # training = all - held out
         np.subtract(atb, atb_t, out=atb_t)
         pooled_t = pyramid.pool(pj.stack_normal_equations(ata_t, atb_t))

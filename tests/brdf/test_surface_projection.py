@@ -183,3 +183,26 @@ def test_fixed_peak_is_a_constraint_of_the_solve_so_a_seen_tail_is_fitted():
     np.testing.assert_allclose(weights[0, 3:].sum(), prior[0, 3:].sum(), rtol=1e-9)
     assert misfit(target[0]) > 0.5  # what a texel that saw nothing keeps
     assert misfit(weights[0]) < 0.15  # measured 0.11
+
+
+def test_clipped_highlights_do_not_pull_the_surface_projection_down():
+    """Samples above a clip level become lower bounds (censored). They are linearised at the
+    cluster's own BRDF (its prior weights), not at basis slot 0, which is a diffuse basis in
+    the surface projection: linearised there, every clipped sample counted as exact at the clip
+    level and the seen texels' lobe peak came out 9 % low (0.907 against 0.988)."""
+    from pipeline.brdf import fitting as ft
+    texel, position, truth, offsets, u, v, r = _plane_capture()
+    clusters = RED[None]
+    group = sp.material_groups(clusters)
+    basis, nbasis, prior = sp.group_bases(clusters, group)
+    cluster = np.zeros(len(texel), np.int32)
+    clip = np.percentile(r[:, 0], 97)
+    censored = (r > clip).any(axis=1)
+    assert censored.sum() > 100
+    seen = texel[:, 0] < 10
+    peak = {}
+    for name, rr in (("full", r), ("clipped", ft.with_censored(np.minimum(r, clip), censored))):
+        weights, *_ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, rr, position,
+                                         sigma=0.004, ridge=0.01, levels=(4.0, 2.0, 1.0, 0.5), fixed_peak=False)
+        peak[name] = np.median(weights[seen, 3:].sum(axis=1))
+    assert abs(peak["clipped"] / peak["full"] - 1.0) < 0.02, peak

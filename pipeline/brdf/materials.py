@@ -96,10 +96,11 @@ class MaterialFitConfig:
     surface_sigma: float = 0.02
     """Surface pooling width, as a fraction of the diagonal of the object's bounding box."""
     surface_levels: tuple[float, ...] = (4.0, 2.0, 1.0, 0.5)
-    """Surface projection: pooling widths (times ``surface_sigma``), coarse to fine, after the
-    whole material; each level's solve is pulled to the one before it, so a texel far from every
-    observed highlight takes the material's measured lobe, not its cluster's (blob relighting
-    0.125 with the single level 1, 0.111 with 2, 1 and 0.094 with 4, 2, 1, 0.5)."""
+    """Surface projection: pooling widths (times ``surface_sigma``), coarse to fine, after each
+    whole cluster; each level's solve is pulled to the one before it, so a texel far from every
+    observed highlight takes its cluster's pooled lobe (blob relighting 0.125 with the single
+    level 1, 0.111 with 2, 1 and 0.094 with 4, 2, 1, 0.5, measured when the first pool was the
+    whole material)."""
     lobe_widths: int = 5
     """Surface projection: lobe bases per material, at exponents spread evenly in log over the
     material's range (3: 0.144 on the blob, whose gold spans N = 72 to 100; 5: 0.094; 7: 0.110)."""

@@ -17,15 +17,18 @@ those clusters, and texture-space windows stop at every UV seam. Hence:
    *peak* ``c^N`` (Lafortune peak in the mirror direction), so the lobe weights carry the peak
    (their sum) and the width (their mix) separately, and diffuse colour is free per texel.
 3. **Surface pooling** (:func:`project_surface`): each lumitexel's normal equations (eq. 7) are
-   summed over the whole group and solved (ridge towards the clusters' own BRDFs); then, coarse
-   to fine, accumulated into sparse voxels of the surface per group, blurred with a Gaussian of
+   summed over its whole cluster and solved (ridge towards the cluster's own BRDF); then, coarse
+   to fine, accumulated into sparse voxels of the surface per group (the first level starting
+   from its lumitexels' cluster solves, averaged with its Gaussian), blurred with a Gaussian of
    width ``sigma`` times each of ``levels`` over the voxels of the same group (a sparse
    matrix: O(surface area)), and solved per voxel with a ridge towards the level before,
    interpolated to the next level's voxels; the finest level, interpolated to every
    lumitexel, is the ridge target of the lumitexel's own solve. Where a texel's samples say a
    lot (its highlight was seen) they win; elsewhere its neighbourhood does, and far from every
-   observed highlight the material's own measured lobe (the split-recluster's cluster of
-   "unseen" texels is biased towards one end of the material's exponents). How strongly each
+   observed highlight its cluster's pooled lobe: the split-recluster cuts a material along its
+   exponent, so the clusters map where the material is sharper or broader. (Starting from the
+   whole material's lobe instead spread one exponent over both of the blob's gold clusters:
+   blob relighting 0.082 against 0.078, with |M| = 3 and automatic |M| alike.) How strongly each
    level is pulled to the one before (the pooling ridge) is chosen per group among a few
    candidates by leave-shots-out validation (:func:`_validation_scores`): how far a few
    observed highlights can be trusted depends on the material (the blob's red plastic takes
@@ -227,52 +230,65 @@ class SurfacePyramid:
     levels : widths in units of ``sigma``, coarse to fine; voxels_per_sigma : voxel = width / this.
     """
 
-    def __init__(self, position, group_of_lumitexel, sigma: float, levels=(1.0,), voxels_per_sigma: float = 2.5):
+    def __init__(self, position, group_of_lumitexel, cluster_of_lumitexel, sigma: float, levels=(1.0,),
+                 voxels_per_sigma: float = 2.5):
         self.group = np.asarray(group_of_lumitexel, np.int64)
-        self.n_groups = int(self.group.max()) + 1 if len(self.group) else 0
+        self.cluster = np.asarray(cluster_of_lumitexel, np.int64)
         n_lum = len(self.group)
-        self.group_sum = sparse.csr_matrix((np.ones(n_lum), (self.group, np.arange(n_lum))), shape=(self.n_groups, n_lum))
-        self.levels = []  # (aggregate: voxel sums, blur, voxel_group, interpolation from the level before)
-        before = None  # (centre, voxel_group, voxel) of the level before; None: the whole group
+        self.n_clusters = int(self.cluster.max()) + 1 if n_lum else 0
+        self.cluster_sum = sparse.csr_matrix((np.ones(n_lum), (self.cluster, np.arange(n_lum))),
+                                             shape=(self.n_clusters, n_lum))
+        membership = sparse.csr_matrix((np.ones(n_lum), (np.arange(n_lum), self.cluster)), shape=(n_lum, self.n_clusters))
+        self.levels = []  # (aggregate, blur, voxel cluster, link from the level before)
+        before = None  # (centre, voxel_group, voxel) of the level before; None: the whole cluster
         for scale in levels:
             width = sigma * scale
             voxel = width / voxels_per_sigma
             voxel_of, voxel_group, centre = surface_voxels(position, self.group, voxel)
             aggregate = sparse.csr_matrix((np.ones(n_lum), (voxel_of, np.arange(n_lum))), shape=(len(centre), n_lum))
             blur = gaussian_voxel_matrix(centre, voxel_group, width)
+            # the first level starts from its lumitexels' cluster solves (see :meth:`targets`)
             link = None if before is None else interpolation_matrix(*before[:2], centre, voxel_group, before[2])
-            self.levels.append((aggregate, blur, voxel_group, link))  # blur @ aggregate is much denser
+            # a cluster standing for each voxel (for its basis size: a group's clusters share bases)
+            voxel_cluster = np.asarray((aggregate @ membership).argmax(axis=1)).ravel()
+            self.levels.append((aggregate, blur, voxel_cluster, link))  # blur @ aggregate is much denser
             before = (centre, voxel_group, voxel)
         self.to_lumitexels = None if before is None else interpolation_matrix(*before[:2], position, self.group, before[2])
 
     def pool(self, stack) -> list:
-        """Pooled normal equations: the whole group's ``(G, S)``, then each level's ``(V_l, S)``.
+        """Pooled normal equations: each whole cluster's ``(C, S)``, then each level's ``(V_l, S)``.
 
         stack : (L, S) stacked normal equations per lumitexel.
         """
-        return [self.group_sum @ stack] + [blur @ (aggregate @ stack) for aggregate, blur, _, _ in self.levels]
+        return [self.cluster_sum @ stack] + [blur @ (aggregate @ stack) for aggregate, blur, _, _ in self.levels]
 
-    def targets(self, pooled, prior_of_lumitexel, representative, nbasis, ridge: float,
-                fixed_peak: bool = True) -> np.ndarray:
+    def targets(self, pooled, cluster_prior, nbasis, ridge: float, fixed_peak: bool = True) -> np.ndarray:
         """Pooled weights at every lumitexel, coarse to fine, each solve pulled to the one before.
 
         Parameters
         ----------
-        pooled : from :meth:`pool`; prior_of_lumitexel : (L, B);
-        representative : (G,) int, a cluster of each group; ridge : relative ridge of every solve.
+        pooled : from :meth:`pool`; cluster_prior : (C, B) each cluster's BRDF in its basis;
+        ridge : relative ridge of every solve.
 
         Returns
         -------
         (L, B) float64
         """
-        counts = np.maximum(np.bincount(self.group, minlength=self.n_groups), 1)[:, None]
-        group_prior = (self.group_sum @ prior_of_lumitexel) / counts
-        weights = _solve_pooled(pooled[0], group_prior, representative, nbasis, ridge, fixed_peak)
-        for level_pooled, (_, _, voxel_group, link) in zip(pooled[1:], self.levels):
-            prior = weights[voxel_group] if link is None else link @ weights
-            weights = _solve_pooled(level_pooled, prior, representative[voxel_group], nbasis, ridge, fixed_peak)
+        weights = _solve_pooled(pooled[0], cluster_prior, np.arange(self.n_clusters), nbasis, ridge, fixed_peak)
+        weights = weights[self.cluster]  # (L, B)
+        for level_pooled, (aggregate, blur, voxel_cluster, link) in zip(pooled[1:], self.levels):
+            if link is None:
+                # the first level's prior: the cluster solves of its lumitexels, averaged with the
+                # level's own Gaussian. The clusters cut a material whose lobe varies smoothly
+                # into pieces; a voxel-sharp prior kept their steps (blob: red plastic split in
+                # two relit 0.073 instead of 0.041 on a shot across the cut)
+                count = blur @ np.asarray(aggregate.sum(axis=1)).ravel()
+                prior = (blur @ (aggregate @ weights)) / np.maximum(count, 1e-12)[:, None]
+            else:
+                prior = link @ weights
+            weights = _solve_pooled(level_pooled, prior, voxel_cluster, nbasis, ridge, fixed_peak)
         if self.to_lumitexels is None:
-            return weights[self.group]
+            return weights
         return self.to_lumitexels @ weights
 
 
@@ -420,8 +436,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     fine_ridge : ridge of each lumitexel's lobe weights towards its pooled ones (relative).
     fixed_peak : hold each solve's lobe-weight sum to its cluster's (pooled: the prior's).
     voxels_per_sigma : voxel size is ``sigma / voxels_per_sigma`` at each level.
-    levels : pooling widths in units of ``sigma``, coarse to fine; before them the whole group
-        is pooled. Each level's voxel solves are pulled (``ridge``) to the level before, the
+    levels : pooling widths in units of ``sigma``, coarse to fine; before them each whole
+        cluster is pooled. Each level's voxel solves are pulled (``ridge``) to the level before, the
         lumitexels' own solves to the last.
     sample_shot : (S,) int, the shot of each sample (for the validation); folds : shots are
         split into this many folds (shot id modulo ``folds``).
@@ -442,15 +458,15 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     prior_l = np.ascontiguousarray(np.asarray(prior, np.float64)[cluster])
     group_l = np.asarray(group, np.int64)[cluster]
     n_groups = int(np.max(group)) + 1
-    representative = np.array([np.flatnonzero(np.asarray(group) == g)[0] for g in range(n_groups)])
     candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
-    pyramid = SurfacePyramid(position, group_l, sigma, levels, voxels_per_sigma)
+    pyramid = SurfacePyramid(position, group_l, cluster, sigma, levels, voxels_per_sigma)
+    cluster_prior = np.asarray(prior, dtype=np.float64)
     # censored samples are linearised at each cluster's own BRDF (slot 0 here is a diffuse basis)
     reference = np.asarray(prior, dtype=np.float64)
     ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, reference)
 
     def weights_for(pooled_, ata_, atb_, value):
-        target = pyramid.targets(pooled_, prior_l, representative, nbasis, value, fixed_peak)
+        target = pyramid.targets(pooled_, cluster_prior, nbasis, value, fixed_peak)
         return _own_solve(ata_, atb_, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak)
 
     # without shots to validate on (or a group the folds say nothing about): the candidate

@@ -9,6 +9,8 @@ No assertions: it only prints figures.
 
     python benchmarks/bench_fit.py                      # 2M lumitexels
     python benchmarks/bench_fit.py --lumitexels 200000  # smaller
+    python benchmarks/bench_fit.py --surface            # the surface projection (positions on a
+                                                        # 1 m plane, samples spread over 24 shots)
 """
 from __future__ import annotations
 
@@ -142,6 +144,8 @@ def main(argv=None):
     ap.add_argument("--materials", type=int, default=5)
     ap.add_argument("--naive-subset", type=int, default=20000, help="lumitexels for the naive comparison")
     ap.add_argument("--auto", action="store_true", help="automatic |M| instead of the true count")
+    ap.add_argument("--surface", action="store_true",
+                    help="surface projection with its validation (lumitexels on a 1 m plane, 24 shots)")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args(argv)
 
@@ -160,8 +164,14 @@ def main(argv=None):
     print(f"jit warm-up: {time.perf_counter() - t:.1f} s")
 
     rss_before = peak_rss_gb()
-    cfg = mt.MaterialFitConfig(materials=None if args.auto else args.materials)
-    fit = mt.fit_materials(data.offsets, data.u, data.v, data.r, data.texel, cfg)
+    extra = {}
+    if args.surface:  # the texel grid as positions on a 1 m plane; shots at random per sample
+        extra["position"] = np.c_[data.texel / float(side), np.zeros(len(data.texel))]
+        extra["sample_shot"] = np.random.default_rng(2).integers(0, 24, int(data.offsets[-1]))
+    cfg = mt.MaterialFitConfig(materials=None if args.auto else args.materials,
+                               projection="surface" if args.surface else "auto")
+    fit = mt.fit_materials(data.offsets, data.u, data.v, data.r, data.texel, cfg, **extra)
+    print(f"projection: {fit.projection}")
     print("\nfit_materials seconds per step:")
     for k, val in fit.timings.items():
         print(f"  {k:8s} {val:8.2f}")

@@ -682,9 +682,11 @@ def _box_pool(values, cluster, texel, n_clusters, radius, passes=2):
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, out):
+def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, held_from, held_sum, penalty, out):
     """NNLS per lumitexel with a ridge pulling its weights towards ``prior (L, B)``; ``ridge (B,)``
-    per weight, relative (see :func:`ridge_nnls`)."""
+    per weight, relative (see :func:`ridge_nnls`); weights ``held_from:`` held to sum
+    ``held_sum (L,)`` by a quadratic penalty ``penalty`` (relative to the same mean diagonal;
+    none when ``held_from >= B``)."""
     n_sel, bmax = atb_all.shape
     nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
     for blk in prange(nb):
@@ -695,21 +697,56 @@ def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, out):
         passive = np.zeros(bmax, np.bool_)
         for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
             m = nbasis[cluster[li]]
-            measured = 0.0
+            trace = 0.0
             for j in range(m):
                 atb[j] = atb_all[li, j]
-                measured += ata_all[li, j, j]
+                trace += ata_all[li, j, j]
                 for i in range(m):
                     ata[j, i] = ata_all[li, j, i]
             for j in range(bmax):
                 out[li, j] = 0.0
-            if measured <= 0.0:
+            if trace <= 0.0:
                 for j in range(m):
                     out[li, j] = prior[li, j]
                 continue
-            ridge_nnls(ata, atb, m, ridge, prior[li], x, passive, z, w, a, b)
+            for j in range(m):  # the ridge of :func:`ridge_nnls`, relative to the data's diagonal
+                reg = trace * (ridge[j] / m)
+                ata[j, j] += reg
+                atb[j] += reg * prior[li, j]
+            hold = trace * (penalty / m)
+            for j in range(held_from, m):
+                atb[j] += hold * held_sum[li]
+                for i in range(held_from, m):
+                    ata[j, i] += hold
+            nnls_normal(ata, atb, m, x, passive, z, w, a, b)
             for j in range(m):
                 out[li, j] = x[j]
+
+
+def prior_solve(ata, atb, cluster, nbasis, prior, ridge, held_from=None, held_sum=None, penalty: float = 1e4):
+    """NNLS of every lumitexel's normal equations with a ridge towards ``prior``, optionally with
+    the weights ``held_from:`` held to a given sum (a quadratic penalty: large enough by default
+    to hold it to ~1e-4).
+
+    Parameters
+    ----------
+    ata : (L, B, B) float64; atb : (L, B) float64; cluster : (L,) int (gives the basis size);
+    nbasis : (C,) int64; prior : (L, B) float; ridge : float or (B,) relative ridge per weight;
+    held_from : int or None; held_sum : (L,) float, the sum to hold.
+
+    Returns
+    -------
+    (L, B) float64 non-negative weights.
+    """
+    bmax = atb.shape[1]
+    out = np.zeros(atb.shape)
+    first = bmax if held_from is None else int(held_from)
+    held = np.zeros(len(atb)) if held_sum is None else np.ascontiguousarray(held_sum, dtype=np.float64)
+    _prior_solve_kernel(ata, atb, np.ascontiguousarray(cluster, np.int32), nbasis,
+                        np.ascontiguousarray(prior, dtype=np.float64),
+                        np.ascontiguousarray(np.broadcast_to(np.asarray(ridge, np.float64), (bmax,))),
+                        first, held, 0.0 if held_from is None else float(penalty), out)
+    return out
 
 
 def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_radius: int = 8,
@@ -750,8 +787,7 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
 
         if coarse_radius > 0:
             ata_c, atb_c = unstack_normal_equations(_box_pool(stack, cluster, texel, n_c, coarse_radius))
-            coarse = np.zeros((n_sel, bmax))
-            _prior_solve_kernel(ata_c, atb_c, cluster, nbasis, prior, np.full(bmax, float(ridge)), coarse)
+            coarse = prior_solve(ata_c, atb_c, cluster, nbasis, prior, float(ridge))
             del ata_c, atb_c
             prior = coarse
             fr = fine_ridge
@@ -761,8 +797,6 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
             ata_f, atb_f = unstack_normal_equations(_box_pool(stack, cluster, texel, n_c, fine_radius, passes=1))
         else:
             ata_f, atb_f = ata, atb
-        weights = np.zeros((n_sel, bmax))
-        _prior_solve_kernel(ata_f, atb_f, cluster, nbasis, np.ascontiguousarray(prior), np.full(bmax, float(fr)),
-                            weights)
+        weights = prior_solve(ata_f, atb_f, cluster, nbasis, prior, float(fr))
     sse = lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights)
     return weights.astype(np.float32), sse

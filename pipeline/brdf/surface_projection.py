@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sparse
-from numba import njit, prange
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -311,64 +310,18 @@ def _solve_pooled(stack, prior, cluster, nbasis, ridge: float, fixed_peak: bool 
     (V, B) float64 non-negative weights.
     """
     a, rhs = pj.unstack_normal_equations(np.asarray(stack, dtype=np.float64))
-    out = np.zeros(rhs.shape)
-    cluster = np.ascontiguousarray(cluster, np.int32)
-    prior = np.ascontiguousarray(prior, dtype=np.float64)
-    strength = np.full(rhs.shape[1], float(ridge))
+    prior = np.asarray(prior, dtype=np.float64)
     if not fixed_peak:
-        pj._prior_solve_kernel(a, rhs, cluster, nbasis, prior, strength, out)
-        return out
+        return pj.prior_solve(a, rhs, cluster, nbasis, prior, float(ridge))
     # the lobe sum (peak) stays the prior's: a pooled solve with a free peak trades it against
     # the width along the tails, as a texel's does (see :func:`_own_solve`)
-    want = np.ascontiguousarray(prior[:, DIFFUSE_BASES:].sum(axis=1))
-    _fixed_sum_kernel(a, rhs, cluster, nbasis, prior, strength, DIFFUSE_BASES, want, PEAK_PENALTY, out)
-    return out
+    return pj.prior_solve(a, rhs, cluster, nbasis, prior, float(ridge), DIFFUSE_BASES,
+                          prior[:, DIFFUSE_BASES:].sum(axis=1), PEAK_PENALTY)
 
 
 #: weight of the fixed-peak constraint ``sum(lobe weights) = peak`` against the lumitexel's data
 #: (times its mean normal-matrix diagonal): a penalty large enough to hold the sum to ~1e-4.
 PEAK_PENALTY = 1e4
-
-
-@njit(parallel=True, cache=True)
-def _fixed_sum_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, first_lobe, lobe_sum, penalty, out):
-    """NNLS per lumitexel with a ridge towards ``prior (L, B)`` (relative, as
-    :func:`projection.ridge_nnls`) and the lobe weights ``first_lobe:`` held to sum
-    ``lobe_sum (L,)`` by a quadratic penalty ``penalty`` (relative to the same mean diagonal)."""
-    n_sel, bmax = atb_all.shape
-    nb = min(512, max(n_sel, 1))
-    for blk in prange(nb):
-        ata = np.zeros((bmax, bmax))
-        atb = np.zeros(bmax)
-        x, z, w, b = np.zeros(bmax), np.zeros(bmax), np.zeros(bmax), np.zeros(bmax)
-        a = np.zeros((bmax, bmax))
-        passive = np.zeros(bmax, np.bool_)
-        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
-            m = nbasis[cluster[li]]
-            trace = 0.0
-            for j in range(m):
-                atb[j] = atb_all[li, j]
-                trace += ata_all[li, j, j]
-                for i in range(m):
-                    ata[j, i] = ata_all[li, j, i]
-            for j in range(bmax):
-                out[li, j] = 0.0
-            if trace <= 0.0:
-                for j in range(m):
-                    out[li, j] = prior[li, j]
-                continue
-            for j in range(m):
-                reg = trace * (ridge[j] / m)
-                ata[j, j] += reg
-                atb[j] += reg * prior[li, j]
-            hold = trace * (penalty / m)
-            for j in range(first_lobe, m):
-                atb[j] += hold * lobe_sum[li]
-                for i in range(first_lobe, m):
-                    ata[j, i] += hold
-            pj.nnls_normal(ata, atb, m, x, passive, z, w, a, b)
-            for j in range(m):
-                out[li, j] = x[j]
 
 
 def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak):
@@ -385,11 +338,9 @@ def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_pea
     # only a little (albedo detail is measured well by every texel's samples)
     strength = np.full(b, pj.DEFAULT_RIDGE)
     strength[DIFFUSE_BASES:] = float(fine_ridge)
-    weights = np.zeros((len(atb), b))
-    target = np.ascontiguousarray(target, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
     if not fixed_peak:
-        pj._prior_solve_kernel(ata, atb, cluster, nbasis, target, strength, weights)
-        return weights
+        return pj.prior_solve(ata, atb, cluster, nbasis, target, strength)
     lobes = slice(DIFFUSE_BASES, b)
     want = np.ascontiguousarray(prior_l[:, lobes].sum(axis=1))
     # the pooled target's lobe mix at the fixed peak: where the texel says nothing, the ridge
@@ -400,7 +351,7 @@ def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_pea
     target[:, lobes] *= np.where(pooled_sum > 1e-9, want / np.maximum(pooled_sum, 1e-9), 0.0)[:, None]
     empty = pooled_sum <= 1e-9
     target[empty, lobes] = prior_l[empty, lobes]
-    _fixed_sum_kernel(ata, atb, cluster, nbasis, target, strength, DIFFUSE_BASES, want, PEAK_PENALTY, weights)
+    weights = pj.prior_solve(ata, atb, cluster, nbasis, target, strength, DIFFUSE_BASES, want, PEAK_PENALTY)
     # the penalty holds the sum to ~1e-4: make it exact
     have = weights[:, lobes].sum(axis=1)
     scale = np.where(have > 1e-9, want / np.maximum(have, 1e-9), 0.0)

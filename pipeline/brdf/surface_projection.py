@@ -250,6 +250,8 @@ class SurfacePyramid:
             link = None if before is None else interpolation_matrix(*before[:2], centre, voxel_group, before[2])
             # a cluster standing for each voxel (for its basis size: a group's clusters share bases)
             voxel_cluster = np.asarray((aggregate @ membership).argmax(axis=1)).ravel()
+            if link is None:  # the first level's Gaussian-weighted lumitexel counts
+                self.first_count = np.maximum(blur @ np.asarray(aggregate.sum(axis=1)).ravel(), 1e-12)
             self.levels.append((aggregate, blur, voxel_cluster, link))  # blur @ aggregate is much denser
             before = (centre, voxel_group, voxel)
         self.to_lumitexels = None if before is None else interpolation_matrix(*before[:2], position, self.group, before[2])
@@ -281,8 +283,7 @@ class SurfacePyramid:
                 # level's own Gaussian. The clusters cut a material whose lobe varies smoothly
                 # into pieces; a voxel-sharp prior kept their steps (blob: red plastic split in
                 # two relit 0.073 instead of 0.041 on a shot across the cut)
-                count = blur @ np.asarray(aggregate.sum(axis=1)).ravel()
-                prior = (blur @ (aggregate @ weights)) / np.maximum(count, 1e-12)[:, None]
+                prior = (blur @ (aggregate @ weights)) / self.first_count[:, None]
             else:
                 prior = link @ weights
             weights = _solve_pooled(level_pooled, prior, voxel_cluster, nbasis, ridge, fixed_peak)

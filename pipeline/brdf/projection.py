@@ -191,6 +191,14 @@ def ridge_nnls(ata, atb, m, ridge, target, x, passive, z, w, a, b):
     cannot pin m weights; without it a basis BRDF that is ~0 at every sampled direction gets an
     unbounded weight, which then explodes under new lights and views. ``ata``/``atb`` are modified.
     """
+    add_ridge(ata, atb, m, ridge, target)
+    nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+
+
+@njit(cache=True, fastmath=False)
+def add_ridge(ata, atb, m, ridge, target) -> float:
+    """Add the relative ridge of :func:`ridge_nnls` to ``ata``/``atb`` in place; returns the
+    mean-diagonal scale it used (the trace of the data's ``ata``)."""
     trace = 0.0
     for j in range(m):
         trace += ata[j, j]
@@ -198,7 +206,7 @@ def ridge_nnls(ata, atb, m, ridge, target, x, passive, z, w, a, b):
         reg = trace * (ridge[j] / m)
         ata[j, j] += reg
         atb[j] += reg * target[j]
-    nnls_normal(ata, atb, m, x, passive, z, w, a, b)
+    return trace
 
 
 @njit(parallel=True, cache=True, fastmath=False)
@@ -697,23 +705,20 @@ def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, held_fr
         passive = np.zeros(bmax, np.bool_)
         for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
             m = nbasis[cluster[li]]
-            trace = 0.0
+            measured = 0.0
             for j in range(m):
                 atb[j] = atb_all[li, j]
-                trace += ata_all[li, j, j]
+                measured += ata_all[li, j, j]
                 for i in range(m):
                     ata[j, i] = ata_all[li, j, i]
             for j in range(bmax):
                 out[li, j] = 0.0
-            if trace <= 0.0:
+            if measured <= 0.0:
                 for j in range(m):
                     out[li, j] = prior[li, j]
                 continue
-            for j in range(m):  # the ridge of :func:`ridge_nnls`, relative to the data's diagonal
-                reg = trace * (ridge[j] / m)
-                ata[j, j] += reg
-                atb[j] += reg * prior[li, j]
-            hold = trace * (penalty / m)
+            trace = add_ridge(ata, atb, m, ridge, prior[li])
+            hold = trace * (penalty / m)  # after the ridge: the ridge stays relative to the data
             for j in range(held_from, m):
                 atb[j] += hold * held_sum[li]
                 for i in range(held_from, m):

@@ -407,15 +407,14 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     nbasis = np.ascontiguousarray(nbasis, np.int64)
     cluster = np.ascontiguousarray(cluster, np.int32)
     offsets = np.ascontiguousarray(offsets, np.int64)
-    prior_l = np.ascontiguousarray(np.asarray(prior, np.float64)[cluster])
+    prior_l = np.ascontiguousarray(np.asarray(prior, np.float64)[cluster])  # (L, B)
     group_l = np.asarray(group, np.int64)[cluster]
     n_groups = int(np.max(group)) + 1
     candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
     pyramid = SurfacePyramid(position, group_l, cluster, sigma, levels, voxels_per_sigma)
     cluster_prior = np.asarray(prior, dtype=np.float64)
     # censored samples are linearised at each cluster's own BRDF (slot 0 here is a diffuse basis)
-    reference = np.asarray(prior, dtype=np.float64)
-    ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, reference)
+    ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, cluster_prior)
 
     def weights_for(pooled_, ata_, atb_, value):
         target = pyramid.targets(pooled_, cluster_prior, nbasis, value, fixed_peak)
@@ -432,7 +431,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
                              f"and at least 2 folds (got {folds})")
         score = _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds,
                                    intensity_weight, ata, atb, group_l, n_groups, candidates, pyramid, weights_for,
-                                   reference)
+                                   cluster_prior)
         informative = score.max(axis=1) > score.min(axis=1)
         pick[informative] = np.argmin(score[informative], axis=1)
         if informative.any():  # else every sample sat in one fold: nothing was predicted

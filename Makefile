@@ -5,7 +5,7 @@ PYTHON ?= python3
 PY      = $(VENV)/bin/python
 OUT    ?= out
 
-.PHONY: demo test venv clean
+.PHONY: demo test venv clean blender-check
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,23 @@ demo: $(VENV)/.installed
 # pytest exits 5 when it collects nothing: that is not a failure; every other code is passed on.
 test: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS); rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+
+# Optional, not part of `make test`: how the UsdPreviewSurface fallback looks in Blender
+# (tools/blender_check/README.md). bpy pins its own numpy and ships no OpenImageIO, so it gets a
+# venv of its own (~400 MB). Default asset: the demo's (run `make demo` first).
+BLENDER_VENV ?= .venv-blender
+ASSET        ?= $(OUT)/assets/synth_blob/synth_blob.usda
+HELDOUT      ?= $(OUT)/capture/heldout.json
+SAMPLES      ?= 64
+
+$(BLENDER_VENV)/.installed:
+	$(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/python -m pip install --quiet 'bpy==5.0.1'
+	touch $@
+
+blender-check: $(BLENDER_VENV)/.installed $(VENV)/.installed
+	$(BLENDER_VENV)/bin/python tools/blender_check/check_asset.py $(ASSET) $(HELDOUT) --samples $(SAMPLES) --out $(OUT)/blender
+	$(VENV)/bin/svbrdf evaluate $(ASSET) $(HELDOUT) --renders $(OUT)/blender -o $(OUT)/blender/evaluation
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -104,7 +104,7 @@ def _evaluate(args) -> int:
     from .evaluate import evaluate_asset
 
     result = evaluate_asset(_asset_file(args.asset), args.heldout, args.output, supersampling=args.supersampling,
-                            progress=not progress.QUIET)
+                            progress=not progress.QUIET, renders=args.renders)
     for shot in result["shots"]:
         print(f"{shot['shot']}: relighting error {shot['relight_error']:.4f}, PSNR {shot['psnr']:.1f} dB")
     print(f"mean relighting error {result['mean_relight_error']:.4f}  ({Path(args.output) / 'evaluate.json'})")
@@ -194,6 +194,8 @@ def add_commands(commands, common) -> None:
     sub.add_argument("heldout", type=Path, help="manifest v1 of the photographs to reproduce")
     sub.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     sub.add_argument("--supersampling", type=int, default=2, help="k x k samples per pixel (default 2)")
+    sub.add_argument("--renders", type=Path,
+                     help="score another renderer's images instead (DIR/<image stem>.exr, e.g. tools/blender_check)")
     common(sub)
     sub.set_defaults(handler=_evaluate)
 

@@ -198,28 +198,52 @@ def comparison_image(photo: np.ndarray, render: np.ndarray, coverage: np.ndarray
 
 # --------------------------------------------------------------------------- evaluation
 def evaluate_shot(asset, geometry, shot, capture, out_dir: Path, supersampling: int,
-                  floor: float = FLOOR, block: int = BLOCK) -> dict:
-    """Render one shot, write its files, return its figures (see :func:`evaluate_asset`)."""
-    from .render.renderer import render
+                  floor: float = FLOOR, block: int = BLOCK, renders: Path | None = None) -> dict:
+    """Render one shot (or read it from ``renders``), write its files, return its figures.
+
+    See :func:`evaluate_asset`. With ``renders``, the image is ``renders/<image stem>.exr``, made
+    by another renderer in this one's convention: linear radiance under the shot's camera and
+    light at exposure 1 (the shot's exposure and clipping are applied here, as to this renderer's
+    images; the ``<stem>.exr`` files evaluate writes are already in the photograph's units). The
+    coverage mask still comes from the asset's mesh, so both renderers are scored on the same
+    blocks.
+    """
+    from .render.renderer import coverage_mask, render
 
     photo, level, exposure, clip_exposure = load_photograph(shot, capture)
-    result = render(asset, shot.camera, shot.light, supersampling, geometry=geometry)
-    if photo.shape != result.image.shape:
-        raise ValueError(f"{shot.images[0]}: photograph is {photo.shape[1]}x{photo.shape[0]}, "
-                         f"camera is {shot.camera.width}x{shot.camera.height}")
-    rendered, clipped = render_like_photo(result.image, level, exposure, clip_exposure, capture.color_space)
     stem = Path(shot.images[0]).stem
-    write_image(out_dir / f"{stem}.exr", rendered, "float")
-    write_image(out_dir / f"{stem}_coverage.png", result.coverage.astype(np.uint8) * np.uint8(255), "uint8")
-    error = relight_error(clipped, photo, result.coverage, floor, block)
-    interior = interior_mask(photo, result.coverage, floor)
+    if renders is None:
+        result = render(asset, shot.camera, shot.light, supersampling, geometry=geometry)
+        image, coverage, seconds = result.image, result.coverage, result.seconds
+    else:
+        image = read_external_render(Path(renders) / f"{stem}.exr", shot)
+        coverage, seconds = coverage_mask(geometry, shot.camera), 0.0
+    if photo.shape != image.shape:
+        raise ValueError(f"{shot.images[0]}: photograph is {photo.shape[1]}x{photo.shape[0]}, "
+                         f"render is {image.shape[1]}x{image.shape[0]}")
+    rendered, clipped = render_like_photo(image, level, exposure, clip_exposure, capture.color_space)
+    if renders is None:
+        write_image(out_dir / f"{stem}.exr", rendered, "float")
+    write_image(out_dir / f"{stem}_coverage.png", coverage.astype(np.uint8) * np.uint8(255), "uint8")
+    error = relight_error(clipped, photo, coverage, floor, block)
+    interior = interior_mask(photo, coverage, floor)
     label = f"{shot.name}  error {error:.4f}"
-    write_image(out_dir / f"{stem}_compare.png", comparison_image(photo, clipped, result.coverage, label), "uint8")
+    write_image(out_dir / f"{stem}_compare.png", comparison_image(photo, clipped, coverage, label), "uint8")
     return {"shot": shot.name, "image": str(shot.images[0]), "relight_error": error,
             "psnr": psnr(clipped, photo, interior),
-            "interior_blocks": int(interior_blocks(photo, result.coverage, floor, block).sum()),
-            "render": f"{stem}.exr", "coverage": f"{stem}_coverage.png", "compare": f"{stem}_compare.png",
-            "seconds": round(result.seconds, 4)}
+            "interior_blocks": int(interior_blocks(photo, coverage, floor, block).sum()),
+            "render": f"{stem}.exr" if renders is None else str(Path(renders) / f"{stem}.exr"),
+            "coverage": f"{stem}_coverage.png", "compare": f"{stem}_compare.png",
+            "seconds": round(seconds, 4)}
+
+
+def read_external_render(path: Path, shot) -> np.ndarray:
+    """(h, w, 3) float32 render of ``shot`` by another renderer: scene-linear in the working space
+    (Blender's EXR output is, with its default Linear Rec.709 scene space)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no render of shot {shot.name!r} (expected <image stem>.exr)")
+    pixels, _clipped = read_linear(path, WORKING_SPACE)
+    return pixels
 
 
 def _finite_mean(values) -> float:
@@ -228,7 +252,7 @@ def _finite_mean(values) -> float:
 
 
 def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Path, out_dir: str | Path,
-                   supersampling: int = 2, progress: bool = True) -> dict:
+                   supersampling: int = 2, progress: bool = True, renders: str | Path | None = None) -> dict:
     """Relighting error of an asset on every shot of a (held-out) manifest.
 
     Parameters
@@ -238,6 +262,8 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
     out_dir : folder for the renders, masks, comparison images and ``evaluate.json``.
     supersampling : k x k samples per pixel.
     progress : show progress (a bar on a terminal, log lines otherwise).
+    renders : folder of another renderer's images of the same shots (``<image stem>.exr``, e.g.
+        from ``tools/blender_check``) to score instead of rendering the asset here.
 
     Returns
     -------
@@ -257,9 +283,10 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
     shots = []
     with progress_bar(len(capture.shots), "evaluate", enabled=progress) as bar:
         for shot in capture.shots:
-            shots.append(evaluate_shot(asset, geometry, shot, capture, out_dir, supersampling))
+            shots.append(evaluate_shot(asset, geometry, shot, capture, out_dir, supersampling, renders=renders))
             bar.update()
     report = {"asset": str(Path(asset_stage_path).resolve()), "manifest": str(capture.path),
+              "renders": str(Path(renders).resolve()) if renders is not None else None,
               "supersampling": int(supersampling), "floor": FLOOR, "block": BLOCK,
               "mean_relight_error": _finite_mean(s["relight_error"] for s in shots),
               "mean_psnr": _finite_mean(s["psnr"] for s in shots), "shots": shots}

@@ -319,21 +319,58 @@ def lobe_albedo(cz: np.ndarray, exponent: np.ndarray) -> np.ndarray:
     return np.where((cz > 0) & (n > 0), albedo, 0.0)
 
 
+#: Largest dielectric F0 the preview carries (ior ~ 18.9).
+F0_MAX = 0.9
+
+
 def f0_to_ior(f0: np.ndarray) -> np.ndarray:
     """Dielectric IOR whose normal-incidence Fresnel ``((ior - 1) / (ior + 1))^2`` is ``f0``."""
-    root = np.sqrt(np.clip(np.asarray(f0, dtype=np.float64), 0.0, 0.9))
+    root = np.sqrt(np.clip(np.asarray(f0, dtype=np.float64), 0.0, F0_MAX))
     return (1.0 + root) / (1.0 - root)
+
+
+#: Specular fraction of the normal-incidence albedo, ``lobe / (lobe + diffuse)`` (luminance),
+#: over which the preview's metallic mask ramps from 0 to 1. Plastics and paints sit well below
+#: (the blob's red plastic 0.43, the DiLiGenT ball about 0.5); metals, whose diffuse part is a
+#: few per cent of their reflectance, above (the blob's gold 0.97).
+METAL_RAMP = (0.85, 0.95)
+
+
+def metalness(lobe_albedo_y: np.ndarray, diffuse_albedo_y: np.ndarray,
+              ramp: tuple[float, float] = METAL_RAMP) -> np.ndarray:
+    """Preview ``metallic`` from how much of a texel's reflectance is its lobe.
+
+    Parameters
+    ----------
+    lobe_albedo_y, diffuse_albedo_y : (...) float, normal-incidence albedos (luminance).
+    ramp : specular fractions where the mask leaves 0 and reaches 1.
+
+    Returns
+    -------
+    (...) float64 in [0, 1].
+    """
+    lobe = np.asarray(lobe_albedo_y, dtype=np.float64)
+    total = lobe + np.asarray(diffuse_albedo_y, dtype=np.float64)
+    fraction = np.divide(lobe, total, out=np.zeros_like(total), where=total > 0)
+    return np.clip((fraction - ramp[0]) / (ramp[1] - ramp[0]), 0.0, 1.0)
 
 
 def preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, weight_image: np.ndarray,
                    surface: np.ndarray) -> dict[str, np.ndarray]:
-    """UsdPreviewSurface (metallic workflow, metallic 0) inputs per surface texel.
+    """UsdPreviewSurface (metallic workflow) inputs per surface texel.
 
     The texel's BRDF is ``sum_b w_b f_(c,b)``: its diffuse part is exactly
     ``sum_b w_b rho_d(c,b)``, and its lobes' albedo at normal incidence is exactly the weighted
     sum of the basis lobes' albedos (the albedo is linear in the BRDF). The lobe width is the
     albedo-weighted mean exponent (summing exponents would make the width depend on the weight
-    scale). Specular colour is not carried: ``F0`` is the luminance of the lobe albedo.
+    scale).
+
+    A dielectric texel (``metallic`` 0) carries its diffuse albedo as the colour, divided by
+    ``1 - F0`` (the preview's layering takes that much off the diffuse), and its lobe strength as
+    ``ior`` (``F0`` = luminance of the lobe albedo: white highlights). A texel whose
+    reflectance is nearly all lobe (:func:`metalness`) is a metal: there the colour is the lobe
+    albedo itself, the coloured ``F0`` of the metallic workflow (its small diffuse part is
+    dropped); in the ramp between, UsdPreviewSurface blends the two as its spec says.
 
     Parameters
     ----------
@@ -342,28 +379,37 @@ def preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, weight_i
 
     Returns
     -------
-    dict of (h, w, ...) float32 arrays (zero off the surface): ``diffuse`` (h, w, 3) = pi rho_d
-    clipped to [0, 1]; ``roughness`` (h, w); ``f0`` (h, w); ``ior`` (h, w) (1.5 off the
-    surface); ``exponent`` (h, w), the mean exponent.
+    dict of (h, w, ...) float32 arrays (zero off the surface): ``diffuse`` (h, w, 3), the
+    ``diffuseColor`` (base colour), clipped to [0, 1]; ``metallic`` (h, w); ``roughness``
+    (h, w); ``f0`` (h, w); ``ior`` (h, w) (1.5 off the surface); ``exponent`` (h, w), the mean
+    exponent.
     """
     from .brdf import lafortune
 
     rho_d, _cxy, cz, n = lafortune.split_params(np.asarray(basis_params, dtype=np.float64))
     albedo = lobe_albedo(cz, n)  # (C, B, K, 3)
     energy = albedo @ LUMINANCE  # (C, B, K)
+    basis_colour = albedo.sum(axis=2)  # (C, B, 3), all lobes of a basis BRDF
     height, width = cluster_image.shape
-    out = {"diffuse": np.zeros((height, width, 3)), "f0": np.zeros((height, width)),
-           "exponent": np.zeros((height, width))}
+    out = {key: np.zeros((height, width)) for key in ("f0", "exponent", "metallic")}
+    out["diffuse"] = np.zeros((height, width, 3))
     rows, cols = np.nonzero(surface)
     c = cluster_image[rows, cols]
     w = weight_image[rows, cols].astype(np.float64)  # (m, B)
-    out["diffuse"][rows, cols] = np.pi * np.einsum("mb,mbk->mk", w, rho_d[c])
+    diffuse_albedo = np.pi * np.einsum("mb,mbk->mk", w, rho_d[c])  # (m, 3)
     lobe_energy = w[:, :, None] * energy[c]  # (m, B, K)
     total = lobe_energy.sum(axis=(1, 2))
-    out["f0"][rows, cols] = total
     mean_n = (lobe_energy * n[c].mean(axis=-1)).sum(axis=(1, 2)) / np.where(total > 0, total, 1.0)
+    metallic = metalness(total, diffuse_albedo @ LUMINANCE)
+    # UsdPreviewSurface attenuates the diffuse by (1 - F) (Storm's Preview.Lighting; Blender's
+    # Principled BSDF by its specular layer's albedo, ~9 % dimmer for the blob's plastic):
+    # undo it at normal incidence, where F = F0, so the preview keeps the measured albedo.
+    dielectric = diffuse_albedo / (1.0 - np.clip(total, 0.0, F0_MAX))[:, None]
+    colour = (1.0 - metallic[:, None]) * dielectric + metallic[:, None] * np.einsum("mb,mbk->mk", w, basis_colour[c])
+    out["f0"][rows, cols] = total
     out["exponent"][rows, cols] = np.where(total > 0, mean_n, 1.0)
-    out["diffuse"] = np.clip(out["diffuse"], 0.0, 1.0)
+    out["metallic"][rows, cols] = metallic
+    out["diffuse"][rows, cols] = np.clip(colour, 0.0, 1.0)
     out["roughness"] = np.where(surface, lafortune_to_roughness(out["exponent"]), 1.0)
     out["ior"] = np.where(surface, f0_to_ior(out["f0"]), 1.5)
     return {key: value.astype(np.float32) for key, value in out.items()}

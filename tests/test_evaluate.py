@@ -143,3 +143,40 @@ def test_evaluate_asset_end_to_end(tmp_path, tool):
         assert coverage[..., 0].any()
     written, _ = read_raw(out / "b.exr")
     np.testing.assert_allclose(written, 4.0 * photos[1], rtol=1e-5)  # render x exposure, unclipped
+
+
+def test_evaluate_scores_another_renderers_images(tmp_path):
+    """``renders=``: images of the shots made elsewhere (linear radiance at exposure 1, named like
+    the photographs) are scored on the same blocks, exposed and clipped like the photographs: the
+    asset's own renders give the same figures, a 10 % brighter one an error, a missing one a clear
+    error."""
+    path, _ = sphere_asset(tmp_path / "asset", transform=mesh_transform())
+    asset = load_asset(path)
+    capture = tmp_path / "capture"
+    (capture / "images").mkdir(parents=True)
+    write_ply(capture / "mesh.ply", asset.vertices, asset.faces, vertex_normals(asset.vertices, asset.faces))
+    renders = tmp_path / "renders"
+    renders.mkdir()
+    shots = []
+    for i, (camera, light) in enumerate(_rig()):
+        radiance = render(asset, camera, light, supersampling=2).image
+        code = np.round(np.clip(2.0 * radiance, 0.0, 1.0) * 65535).astype(np.uint16)  # clips
+        write_image(capture / f"images/p{i}.png", code, "uint16")
+        write_image(renders / f"p{i}.exr", (1.1 if i == 0 else 1.0) * radiance, "float")
+        shots.append({"camera": _camera_json(camera), "image": f"images/p{i}.png", "exposure": 2.0,
+                      "light": {"position": light.position.tolist(), "intensity": light.intensity.tolist()}})
+    manifest = {"format": "svbrdf-capture/1", "name": "sphere", "mesh": "mesh.ply",
+                "color_space": "lin_rec709", "shots": shots}
+    (capture / "heldout.json").write_text(json.dumps(manifest))
+
+    own = evaluate_asset(path, capture / "heldout.json", tmp_path / "own", supersampling=2, progress=False)
+    other = evaluate_asset(path, capture / "heldout.json", tmp_path / "other", progress=False, renders=renders)
+    assert other["renders"] == str(renders.resolve())
+    assert other["shots"][1]["relight_error"] == pytest.approx(own["shots"][1]["relight_error"], abs=1e-6)
+    assert own["shots"][0]["relight_error"] < 1e-3 < other["shots"][0]["relight_error"]
+    assert not (tmp_path / "other" / "p0.exr").exists()  # the other renderer's image is not rewritten
+    assert (tmp_path / "other" / "p0_compare.png").is_file()
+
+    (renders / "p1.exr").unlink()
+    with pytest.raises(FileNotFoundError, match="p1.exr.*shot_001"):
+        evaluate_asset(path, capture / "heldout.json", tmp_path / "again", progress=False, renders=renders)

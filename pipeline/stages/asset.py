@@ -9,7 +9,7 @@ Inputs (upstream layers)
 Outputs
     ``maps/index.png`` (uint16, one channel, ``EMPTY_INDEX`` = 65535 on no surface),
     ``maps/weights_<c>.exr`` (one per cluster, B float channels, zero outside the cluster),
-    ``maps/preview_{diffuse,roughness,ior}.exr`` (the UsdPreviewSurface fallback), every map
+    ``maps/preview_{diffuse,metallic,roughness,ior}.exr`` (the UsdPreviewSurface fallback), every map
     with gutters (:mod:`pipeline.textures`); the Material with ``LafortuneSVBRDFAPI`` applied and
     a UsdPreviewSurface network, bound to the mesh. Optional: tiled mip-mapped ``.tx`` copies,
     and ``maps/<name>.usdz``, a self-contained package of the published look.
@@ -190,7 +190,7 @@ def write_maps(folder: Path, inputs: AssetInputs, config: Config) -> Maps:
 
     values = textures.preview_values(inputs.basis_params, cluster_image, weight_image, surface)
     preview = {}
-    for key in ("diffuse", "roughness", "ior"):
+    for key in ("diffuse", "metallic", "roughness", "ior"):
         filled_map = textures.fill_nearest(values[key], surface, gutter, config.gutter)
         preview[key] = textures.write_float(folder / f"preview_{key}.exr", filled_map, "half")
 
@@ -253,11 +253,12 @@ def _fit_statistics(inputs: AssetInputs) -> dict:
 
 def author_preview(stage: Usd.Stage, material: UsdShade.Material, maps: dict[str, str],
                    uv_primvar: str = "st") -> UsdShade.Shader:
-    """The UsdPreviewSurface fallback network (metallic workflow, metallic 0) under ``material``.
+    """The UsdPreviewSurface fallback network (metallic workflow, metal mask) under ``material``.
 
     Parameters
     ----------
-    maps : asset paths of the ``diffuse`` (linear RGB EXR), ``roughness`` and ``ior`` textures.
+    maps : asset paths of the ``diffuse`` (linear RGB EXR), ``metallic``, ``roughness`` and
+        ``ior`` textures.
 
     Returns
     -------
@@ -273,8 +274,8 @@ def author_preview(stage: Usd.Stage, material: UsdShade.Material, maps: dict[str
     surface.CreateIdAttr("UsdPreviewSurface")
     # Metallic workflow: Blender's importer ignores useSpecularWorkflow (docs/asset.md).
     surface.CreateInput("useSpecularWorkflow", Sdf.ValueTypeNames.Int).Set(0)
-    surface.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.0)
     channels = {"diffuse": ("diffuseColor", Sdf.ValueTypeNames.Color3f, "rgb", Sdf.ValueTypeNames.Float3),
+                "metallic": ("metallic", Sdf.ValueTypeNames.Float, "r", Sdf.ValueTypeNames.Float),
                 "roughness": ("roughness", Sdf.ValueTypeNames.Float, "r", Sdf.ValueTypeNames.Float),
                 "ior": ("ior", Sdf.ValueTypeNames.Float, "r", Sdf.ValueTypeNames.Float)}
     for key, (input_name, input_type, output_name, output_type) in channels.items():

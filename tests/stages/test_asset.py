@@ -348,9 +348,9 @@ def test_preview_network_and_binding(strip):
     assert bound.GetPath() == material.GetPath()
     surface = material.ComputeSurfaceSource()[0]
     assert surface.GetIdAttr().Get() == "UsdPreviewSurface"
-    assert surface.GetInput("metallic").Get() == 0.0 and surface.GetInput("useSpecularWorkflow").Get() == 0
+    assert surface.GetInput("useSpecularWorkflow").Get() == 0
     sources = {}
-    for name in ("diffuseColor", "roughness", "ior"):
+    for name in ("diffuseColor", "metallic", "roughness", "ior"):
         texture = surface.GetInput(name).GetConnectedSources()[0][0].source
         shader = UsdShade.Shader(texture.GetPrim())
         assert shader.GetIdAttr().Get() == "UsdUVTexture"
@@ -358,11 +358,16 @@ def test_preview_network_and_binding(strip):
         reader = UsdShade.Shader(shader.GetInput("st").GetConnectedSources()[0][0].source.GetPrim())
         assert reader.GetIdAttr().Get() == "UsdPrimvarReader_float2" and reader.GetInput("varname").Get() == "st"
         sources[name] = read_float(Path(shader.GetInput("file").Get().resolvedPath))
-    # Diffuse colour of each measured texel = pi sum_b w_b rho_d(c, b) (half-float precision).
+    # The strip's materials are dielectrics (their lobes are a fraction of their albedo): metallic
+    # 0, and the diffuse colour of each measured texel is pi sum_b w_b rho_d(c, b) / (1 - F0)
+    # (half floats; F0 from the ior map).
     cols, rows = truth["texel"][:, 0], truth["texel"][:, 1]
+    np.testing.assert_array_equal(sources["metallic"][rows, cols, 0], 0.0)
+    ior = sources["ior"][rows, cols, 0].astype(np.float64)
+    f0 = ((ior - 1) / (ior + 1)) ** 2
     rho_d = lafortune.split_params(truth["params"].astype(np.float64))[0]
     expected = np.pi * np.einsum("nb,nbk->nk", truth["weights"], rho_d[truth["cluster"]])
-    np.testing.assert_allclose(sources["diffuseColor"][rows, cols], expected, rtol=2e-3, atol=1e-4)
+    np.testing.assert_allclose(sources["diffuseColor"][rows, cols] * (1 - f0[:, None]), expected, rtol=3e-3, atol=1e-4)
     # Cluster 2 texels are mostly its sharp basis 0 (n = 300): smoother than cluster 1 (n = 5).
     rough = sources["roughness"][rows, cols, 0]
     assert rough[truth["cluster"] == 2].max() < rough[truth["cluster"] == 1].min()
@@ -384,7 +389,7 @@ def test_published_asset_validates_and_lists_every_map(strip):
     layers, assets, unresolved = UsdUtils.ComputeAllDependencies(Sdf.AssetPath(str(folder.interface)))
     listed = {Path(a).resolve() for a in assets}
     maps = {p.resolve() for p in (folder.path / "maps").iterdir() if p.suffix in (".png", ".exr")}
-    assert len(maps) == 1 + 3 + 3
+    assert len(maps) == 1 + 3 + 4  # index, 3 weight maps, 4 preview maps
     assert maps <= listed, sorted(maps - listed)
     assert not [u for u in unresolved if "maps" in u]
 
@@ -425,6 +430,30 @@ def test_roughness_mapping_matches_the_lobe_half_width():
         assert view[np.argmax(ggx < 0.5)] == pytest.approx(view[np.argmax(lafortune_lobe < 0.5)], rel=1e-3)
     assert float(textures.lafortune_to_roughness(1e4)) == pytest.approx(0.956 * 1e4 ** -0.25, rel=0.01)
     assert np.all(np.diff(textures.lafortune_to_roughness(np.array([1.0, 5, 50, 500]))) < 0)
+
+
+def test_preview_colour_is_the_albedo_of_a_dielectric_and_the_lobe_of_a_metal():
+    """A plastic keeps pi rho_d as its colour and its lobe in ior; a gold-like texel (lobe 97 % of
+    its albedo) becomes metallic, coloured by its lobe albedo; the ramp between is linear."""
+    n = 88.0
+    lobe_albedo = np.array([0.887, 0.647, 0.313])
+    cz = (lobe_albedo * (n + 2) / (2 * np.pi)) ** (1 / n)
+    plastic = lafortune.join_params(np.array([0.145, 0.026, 0.019]), np.full((1, 3), -0.9946),
+                                    np.full((1, 3), 0.9946), np.full((1, 3), 40.5))
+    gold = lafortune.join_params(np.array([0.0096, 0.0064, 0.0032]), -cz[None], cz[None], np.full((1, 3), n))
+    basis = np.stack([plastic, gold])[:, None]  # (C=2, B=1, 3, P)
+    cluster = np.array([[0, 1]])
+    values = textures.preview_values(basis, cluster, np.ones((1, 2, 1)), np.ones((1, 2), bool))
+    assert values["metallic"][0].tolist() == [0.0, 1.0]
+    plastic_f0 = float(textures.lobe_albedo(np.full(3, 0.9946), np.full(3, 40.5)) @ textures.LUMINANCE)
+    assert values["f0"][0, 0] == pytest.approx(plastic_f0, rel=1e-5)
+    # The dielectric's colour makes up for the (1 - F0) the preview's layering takes off the diffuse.
+    np.testing.assert_allclose(values["diffuse"][0, 0] * (1 - plastic_f0), np.pi * np.array([0.145, 0.026, 0.019]),
+                               rtol=1e-5)
+    np.testing.assert_allclose(values["diffuse"][0, 1], lobe_albedo, rtol=1e-5)
+    assert values["roughness"][0, 1] == pytest.approx(float(textures.lafortune_to_roughness(n)), rel=1e-6)
+    ramp = textures.metalness(np.array([0.8, 0.9, 0.99]), np.array([0.2, 0.1, 0.01]))
+    np.testing.assert_allclose(ramp, [0.0, 0.5, 1.0], atol=1e-12)
 
 
 def test_lobe_albedo_is_the_normal_incidence_integral():

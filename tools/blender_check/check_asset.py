@@ -3,14 +3,17 @@
 Runs in its own venv with ``bpy`` from PyPI (see README.md): no pipeline import, no OIIO, no
 pxr (bpy bundles its own USD); the manifest is plain JSON and images go through Blender.
 
-    blender-venv/bin/python tools/blender_check/check_asset.py OUT/blob/blob.usda \\
-        shared/captures/blob/heldout.json --shots 0 1 --samples 64 --out /tmp/blender_check
+    .venv-blender/bin/python tools/blender_check/check_asset.py OUT/blob/blob.usda \\
+        ../shared/captures/blob/heldout.json --samples 64 --out out/blender
+    .venv/bin/svbrdf evaluate OUT/blob/blob.usda ../shared/captures/blob/heldout.json \\
+        --renders out/blender -o out/blender/evaluation
 
 For each shot: the USD importer's view of the material (which Principled BSDF inputs are
-textured: the preview network relies on Base Color, Roughness and IOR arriving as textures),
-a Cycles render with the shot's calibrated camera and point light, and, when the held-out photo
-exists, the RMS difference and the least-squares scale between render and photo (a scale far
-from 1 with a small scaled RMS points at light units, not at the material).
+textured), and a Cycles render ``<image stem>.exr`` with the shot's calibrated camera and light,
+direct light only. ``svbrdf evaluate --renders`` then scores them with the pipeline's
+relighting error. For EXR photographs this script also prints the least-squares scale from
+render to photo (a scale far from 1 with a small scaled RMS points at light units, not at the
+material).
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ import sys
 from pathlib import Path
 
 import bpy
+import mathutils
 import numpy as np
 
 #: Cycles point lights: radiant intensity I [W/sr] = power / (4 pi) (Blender manual, "Light
@@ -37,6 +41,7 @@ def reset_scene():
     scene.render.image_settings.file_format = "OPEN_EXR"
     scene.render.image_settings.color_depth = "32"
     scene.render.film_transparent = False
+    scene.cycles.max_bounces = 0  # direct light only: the manifest neglects interreflections
     world = bpy.data.worlds.new("black")
     world.use_nodes = True
     world.node_tree.nodes["Background"].inputs["Strength"].default_value = 0.0
@@ -46,7 +51,9 @@ def reset_scene():
 
 def import_asset(path: Path) -> list[str]:
     """Import the USD asset; returns a report of the imported Principled BSDF inputs."""
-    bpy.ops.wm.usd_import(filepath=str(path))
+    # Only the mesh and its material: the asset also carries the capture rig (training cameras
+    # and lights), which would light the held-out shot too.
+    bpy.ops.wm.usd_import(filepath=str(path), import_cameras=False, import_lights=False)
     report = []
     for material in bpy.data.materials:
         if not material.use_nodes:
@@ -85,7 +92,9 @@ def place_camera(scene, camera: dict):
     data.shift_y = (float(camera["cy"]) - height / 2.0) / side
     data.clip_start, data.clip_end = 1e-3, 1e3
     obj = bpy.data.objects.new("heldout", data)
-    obj.matrix_world = [list(row) for row in c2w]  # mathutils takes rows
+    # A Matrix, not a nested list: a list assigned to matrix_world is read column-major and
+    # drops the translation.
+    obj.matrix_world = mathutils.Matrix(c2w.tolist())
     scene.collection.objects.link(obj)
     scene.camera = obj
     scene.render.resolution_x, scene.render.resolution_y = width, height
@@ -95,14 +104,28 @@ def place_camera(scene, camera: dict):
 
 
 def place_light(scene, light: dict, default_intensity):
+    """The shot's light: a point light of radius 0, or a sun for a directional light."""
     intensity = np.array(light.get("intensity", default_intensity), dtype=np.float64)
     peak = float(intensity.max())
-    data = bpy.data.lights.new("heldout", "POINT")
-    data.energy = peak * WATTS_PER_INTENSITY
+    if "direction" in light:
+        # Sun strength is the irradiance on a surface facing it, as the manifest's directional
+        # intensity; the sun shines along its local -z, the manifest's direction points to it.
+        data = bpy.data.lights.new("heldout", "SUN")
+        data.energy = peak
+        data.angle = 0.0
+        rotation = mathutils.Vector(light["direction"]).to_track_quat("Z", "Y")
+    else:
+        data = bpy.data.lights.new("heldout", "POINT")
+        data.energy = peak * WATTS_PER_INTENSITY
+        data.shadow_soft_size = 0.0  # the capture's lights are points
+        rotation = None
     data.color = tuple(intensity / peak) if peak > 0 else (1.0, 1.0, 1.0)
-    data.shadow_soft_size = 0.0  # the capture's lights are points
     obj = bpy.data.objects.new("heldout_light", data)
-    obj.location = tuple(light["position"])
+    if rotation is None:
+        obj.location = tuple(light["position"])
+    else:
+        obj.rotation_mode = "QUATERNION"
+        obj.rotation_quaternion = rotation
     scene.collection.objects.link(obj)
 
 
@@ -129,26 +152,28 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("asset", type=Path, help="OUT/<name>/<name>.usda")
     parser.add_argument("manifest", type=Path, help="held-out shots (svbrdf-capture/1 JSON)")
-    parser.add_argument("--shots", type=int, nargs="*", default=[0])
+    parser.add_argument("--shots", type=int, nargs="*", help="shot indices (default: every shot)")
     parser.add_argument("--samples", type=int, default=64)
     parser.add_argument("--out", type=Path, default=Path("blender_check"))
     args = parser.parse_args(argv)
     manifest = json.loads(args.manifest.read_text())
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
-    for index in args.shots:
+    for index in (range(len(manifest["shots"])) if args.shots is None else args.shots):
         shot = manifest["shots"][index]
         scene = reset_scene()
         scene.cycles.samples = args.samples
         report = import_asset(args.asset.resolve())
         place_camera(scene, shot["camera"])
         place_light(scene, shot["light"], manifest.get("light_intensity"))
-        target = args.out / f"shot_{index:03d}.exr"
+        # Named like the shot's (first) image, as `svbrdf evaluate --renders` expects.
+        first = shot["image"] if "image" in shot else shot["brackets"][0]["image"]
+        target = args.out / f"{Path(first).stem}.exr"
         scene.render.filepath = str(target)
         bpy.ops.render.render(write_still=True)
         result = {"shot": index, "render": str(target), "material": report}
-        photo = args.manifest.parent / shot["image"] if "image" in shot else None
-        if photo is not None and photo.is_file():
+        photo = args.manifest.parent / first
+        if photo.suffix.lower() == ".exr" and photo.is_file():  # a quick look; the figure is evaluate's
             result.update(compare(pixels_of(target), pixels_of(photo)))
         results.append(result)
         print(json.dumps(result, indent=1))

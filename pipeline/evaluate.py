@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .acquisition.hdr import merge_files
 from .imageio import WORKING_SPACE, convert_colour, image_info, read_linear, saturation_level, write_image
 
 FLOOR = 1e-4
@@ -120,10 +121,9 @@ def clip_like_photo(render: np.ndarray, level: float, colour_space: str) -> np.n
 def load_photograph(shot, capture) -> tuple[np.ndarray, float, float, float]:
     """A shot's photograph in the linear working space, and how to clip a render like it.
 
-    Bracketed shots are merged here (mean of ``pixel / exposure`` over the unclipped brackets
-    weighted by ``exposure^2``, the inverse variance of quantisation noise; the shortest
-    exposure where all clip), giving an exposure-1 photograph that clips where the
-    shortest bracket does.
+    Bracketed shots are merged as the hdr stage merges them
+    (:func:`pipeline.acquisition.hdr.merge_files`), giving an exposure-1 photograph that clips
+    where the shortest bracket does.
 
     Returns
     -------
@@ -136,17 +136,7 @@ def load_photograph(shot, capture) -> tuple[np.ndarray, float, float, float]:
         photo, _ = read_linear(shot.image, capture.color_space, capture.saturation)
         level = saturation_level(image_info(shot.image), capture.saturation)
         return photo, level, shot.exposure, shot.exposure
-    total, weight, shortest = None, None, None
-    for bracket in sorted(shot.brackets, key=lambda b: b.exposure):
-        pixels, clipped = read_linear(bracket.image, capture.color_space, capture.saturation)
-        radiance = pixels / bracket.exposure
-        if total is None:
-            total, weight, shortest = np.zeros_like(radiance), np.zeros(radiance.shape[:2]), radiance
-        # quantisation noise in radiance units scales as 1 / exposure: inverse-variance weights
-        w = np.where(clipped, 0.0, bracket.exposure ** 2)
-        total += w[..., None] * radiance
-        weight += w
-    merged = np.where(weight[..., None] > 0, total / np.where(weight > 0, weight, 1.0)[..., None], shortest)
+    merged = merge_files(shot.brackets, capture.color_space, capture.saturation, WORKING_SPACE).radiance
     first = min(shot.brackets, key=lambda b: b.exposure)
     level = saturation_level(image_info(first.image), capture.saturation)
     return merged.astype(np.float32), level, 1.0, first.exposure

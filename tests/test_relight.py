@@ -15,10 +15,11 @@ from pipeline.cli import main
 
 pytestmark = pytest.mark.e2e
 
-#: Blob: a regression guard at the measured 0.085 (surface projection; 0.220 before it). The
-#: product target 0.06 is not met yet: see README.
+#: Blob: a regression guard above the measured 0.078 (surface projection; 0.220 before it).
+#: The product target 0.06 is not met: see README.
 BLOB_BOUND = 0.10
-#: Ball: the product target, with |M| = 1 given as the seed requires (one material).
+#: Ball: the product target, with the defaults (automatic |M|: the held-out shots keep the one
+#: material in one cluster; the seed's rule with |M| = 1 gives the same).
 BALL_BOUND = 0.09
 
 
@@ -44,7 +45,9 @@ def test_blob_relighting(blob_dir, tmp_path, capsys):
 
 
 def test_ball_relighting(ball_dir, tmp_path, capsys):
-    result = _relight(ball_dir / "capture.json", ball_dir / "heldout.json", tmp_path, "--fit-materials", "1")
-    _print("DiLiGenT ball (|M|=1)", result, capsys)
+    result = _relight(ball_dir / "capture.json", ball_dir / "heldout.json", tmp_path)
+    fit = json.loads((tmp_path / "assets" / "diligent_ball" / "report.json").read_text())  # the fit stage's
+    _print(f"DiLiGenT ball (automatic |M|: {fit['clusters']} cluster(s))", result, capsys)
     assert len(result["shots"]) == 16
+    assert fit["clusters"] == 1  # before the held-out cap: 4 clusters, relighting 0.186
     assert result["mean_relight_error"] <= BALL_BOUND

@@ -43,6 +43,15 @@ Splits that do not pay off
     energy of all lumitexels: a split must remove a noticeable part of the initial relative
     error to count as a new material.
     A cluster whose split is refused is not tried again; the next-largest is split instead.
+
+Held-out shots (automatic |M| only)
+    The training error always drops when a cluster is split; on real photographs (a BRDF the
+    Lafortune model only approximates, clipped highlights) splitting one material can go on
+    fitting how the mismatch varies with direction. Given ``validation`` (the same lumitexels'
+    samples from held-out shots, :func:`fitting.split_by_shot`), the splitting runs as above
+    on the other shots, and the result is the state along the way (1, 2, ... clusters) with the
+    fewest clusters whose held-out error is within ``validation_margin`` (relative) of the
+    lowest.
 """
 from __future__ import annotations
 
@@ -125,6 +134,11 @@ class _State:
                           intensity_weight=self.cfg["intensity_weight"],
                           maxeval=maxeval or self.cfg["refit_evals"])
         return res.params
+
+    def sse(self, params, assign):
+        """Sum over the subset of each lumitexel's samples' eq. 1 error under its BRDF."""
+        err = self.errors(params)
+        return float((err[np.arange(len(assign)), assign] * self.counts).sum())
 
     def total_error(self, err, assign):
         """Eq. 3 summed over clusters: sum_L E_f(L) of the assigned BRDF."""
@@ -209,7 +223,8 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
                        epsilon: float = 0.01, max_global_iterations: int = 10,
                        max_local_iterations: int = 8, split_margin: float = 0.02,
                        max_clusters: int = 32, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT,
-                       refit_evals: int = 40, single_evals: int = 200, progress=None) -> Clustering:
+                       refit_evals: int = 40, single_evals: int = 200, progress=None,
+                       validation=None, validation_margin: float = 0.02) -> Clustering:
     """Cluster the lumitexels ``sel`` by splitting and reclustering (seed 6.2 - 6.4).
 
     Parameters
@@ -221,6 +236,9 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
     tau : float, eq. 4 split scale (in units of the per-lumitexel spread)
     epsilon : float, stop global reclustering below this changed fraction
     progress : optional callable(fraction in [0, 1])
+    validation : optional (offsets, u, v, r) of held-out samples of the same lumitexels (same
+        indexing); automatic |M| then returns the fewest clusters whose held-out error is within
+        ``validation_margin`` (relative) of the best state's. Ignored when ``materials`` is given.
 
     Returns
     -------
@@ -242,6 +260,7 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
     signal_all = max(float(signal.mean()), 1e-30)
     target = None if materials is None else max(2 * int(materials) - 1, 1)
     limit = target if target is not None else max_clusters
+    states = [(params, assign)]  # after each accepted split, for the held-out choice
     unsplittable: set = set()  # clusters whose split did not pay off (noise-limited)
     while params.shape[0] < limit:
         n_c = params.shape[0]
@@ -284,6 +303,22 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
         params, assign, err = trial_params, trial_assign, trial_err
         unsplittable.clear()  # memberships changed: a refused cluster may split now
         history.append((params.shape[0], state.rms(params, assign)))
+        states.append((params, assign))
         if progress is not None:
             progress(min(params.shape[0] / limit, 1.0))
+    if validation is not None and target is None and len(states) > 1:
+        chosen = _held_out_choice(_State(validation, sel, lobes, cfg), states, validation_margin)
+        params, assign = states[chosen]
+        history = history[:chosen + 1]
     return Clustering(params=params, assign=assign, sel=sel, single=single, history=history)
+
+
+def _held_out_choice(held_out: "_State", states: list, margin: float) -> int:
+    """Index of the fewest-cluster state whose held-out error is within ``margin`` of the best.
+
+    The whole sequence is scored, not each split on its own: an intermediate state (one
+    material split off, the rest still merged) can predict held-out light worse than both its
+    neighbours (measured on the blob: 2 clusters 5x the one-BRDF error, 5 clusters 0.07x).
+    """
+    errors = np.array([held_out.sse(params, assign) for params, assign in states])
+    return int(np.flatnonzero(errors <= (1.0 + margin) * errors.min())[0])

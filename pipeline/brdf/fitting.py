@@ -284,6 +284,33 @@ def _arrays(u, v, r):
     return u, np.ascontiguousarray(v, dtype=u.dtype), np.ascontiguousarray(r, dtype=u.dtype)
 
 
+def split_by_shot(offsets, u, v, r, sample_shot, folds: int, fold: int = 0):
+    """Split every lumitexel's samples into kept and held-out shots (``shot % folds == fold``).
+
+    Parameters
+    ----------
+    offsets : (L+1,) int64; u, v, r : (S, ...) arrays; sample_shot : (S,) int.
+
+    Returns
+    -------
+    kept, held : each ``(offsets (L+1,), u, v, r)`` over the same L lumitexels, or None when
+        one side would have no samples at all.
+    """
+    sample_shot = np.asarray(sample_shot)
+    if len(sample_shot) != offsets[-1]:
+        raise ValueError(f"sample_shot has {len(sample_shot)} entries for {offsets[-1]} samples")
+    held = (sample_shot % folds) == fold
+    lumitexel = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    parts = []
+    for mask in (~held, held):
+        if not mask.any():
+            return None
+        counts = np.bincount(lumitexel[mask], minlength=len(offsets) - 1)
+        part_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        parts.append((part_offsets, *_arrays(u[mask], v[mask], r[mask])))
+    return parts[0], parts[1]
+
+
 def with_censored(r, censored):
     """``r`` (S, 3) with the censoring flag as a fourth column (see the module docstring).
 

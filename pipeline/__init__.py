@@ -6,9 +6,15 @@ registry has been built are silently ignored, so this module does it first and n
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 __version__ = "0.1.0"
+
+# numba tries TBB first; the `tbb` wheel that comes with the dependencies is older than numba
+# accepts, so every run printed a NumbaWarning before falling back to OpenMP. Ask for OpenMP
+# first (thread-safe, like TBB); a user's own setting wins. Read when numba is first imported.
+os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
 
 
 def _plugin_dirs() -> list[Path]:

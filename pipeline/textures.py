@@ -23,10 +23,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from scipy import ndimage
 
 from . import conventions
+from .geometry.atlas import rasterise_texels
 from .imageio import write_image
 
 #: Index-texture value of texels on no surface (the largest uint16).
@@ -36,32 +36,6 @@ LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 # --------------------------------------------------------------------------- coverage
-@njit(cache=True)
-def _rasterize(tri: np.ndarray, mask: np.ndarray) -> None:
-    """Mark texels whose centre lies in (or on an edge of) any triangle of ``tri (n, 3, 2)``."""
-    height, width = mask.shape
-    for t in range(tri.shape[0]):
-        ax, ay = tri[t, 0, 0], tri[t, 0, 1]
-        bx, by = tri[t, 1, 0], tri[t, 1, 1]
-        cx, cy = tri[t, 2, 0], tri[t, 2, 1]
-        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-        if area == 0.0:
-            continue
-        x0 = max(int(math.floor(min(ax, bx, cx) - 0.5)), 0)
-        x1 = min(int(math.ceil(max(ax, bx, cx) - 0.5)), width - 1)
-        y0 = max(int(math.floor(min(ay, by, cy) - 0.5)), 0)
-        y1 = min(int(math.ceil(max(ay, by, cy) - 0.5)), height - 1)
-        for y in range(y0, y1 + 1):
-            py = y + 0.5
-            for x in range(x0, x1 + 1):
-                px = x + 0.5
-                w0 = ((bx - px) * (cy - py) - (by - py) * (cx - px)) / area
-                w1 = ((cx - px) * (ay - py) - (cy - py) * (ax - px)) / area
-                w2 = 1.0 - w0 - w1
-                if w0 >= -1e-9 and w1 >= -1e-9 and w2 >= -1e-9:
-                    mask[y, x] = True
-
-
 def chart_coverage(corner_st: np.ndarray, width: int, height: int) -> np.ndarray:
     """Texels whose centre lies inside a UV triangle (the surface the atlas covers).
 
@@ -76,9 +50,8 @@ def chart_coverage(corner_st: np.ndarray, width: int, height: int) -> np.ndarray
     """
     corner_st = np.asarray(corner_st, dtype=np.float64).reshape(-1, 3, 2)
     texel = conventions.st_to_texel(corner_st.reshape(-1, 2), width, height).reshape(-1, 3, 2)
-    mask = np.zeros((height, width), dtype=np.bool_)
-    _rasterize(np.ascontiguousarray(texel), mask)
-    return mask
+    owner, _, _, _ = rasterise_texels(texel, width, height)  # the lumitexels' own rasteriser
+    return owner >= 0
 
 
 # --------------------------------------------------------------------------- gutters

@@ -329,6 +329,30 @@ def _rasterise(corners, width, height, owner, b1, b2):
     return overlaps
 
 
+def rasterise_texels(corners: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The triangle under each texel centre (top-left rule: a centre on a shared edge belongs to
+    exactly one of its triangles). The one texel rasteriser of the project.
+
+    Parameters
+    ----------
+    corners : (nf, 3, 2) float, triangle corners in texel coordinates (x right, y down; the
+        centre of texel (col, row) is (col + 0.5, row + 0.5)).
+    width, height : texture size in texels.
+
+    Returns
+    -------
+    owner : (height, width) int32, face index or -1.
+    b1, b2 : (height, width) float64, barycentric weights of corners 1 and 2 there.
+    overlaps : int, texel centres claimed by more than one triangle (the first keeps them).
+    """
+    corners = np.ascontiguousarray(corners, dtype=np.float64)
+    owner = np.full((height, width), -1, dtype=np.int32)
+    b1 = np.zeros((height, width))
+    b2 = np.zeros((height, width))
+    overlaps = _rasterise(corners, width, height, owner, b1, b2)
+    return owner, b1, b2, int(overlaps)
+
+
 def rasterise(atlas: Atlas) -> TexelMap:
     """The lumitexels of an atlas: every texel whose centre lies on a triangle in UV space.
 
@@ -336,14 +360,10 @@ def rasterise(atlas: Atlas) -> TexelMap:
     -------
     TexelMap, texels in row-major order (row 0 = top of the texture image).
     """
-    corners = np.ascontiguousarray(atlas.corner_texels(), dtype=np.float64)
-    owner = np.full((atlas.height, atlas.width), -1, dtype=np.int32)
-    b1 = np.zeros((atlas.height, atlas.width))
-    b2 = np.zeros((atlas.height, atlas.width))
-    overlaps = _rasterise(corners, atlas.width, atlas.height, owner, b1, b2)
+    owner, b1, b2, overlaps = rasterise_texels(atlas.corner_texels(), atlas.width, atlas.height)
     rows, cols = np.nonzero(owner >= 0)
     return TexelMap(np.stack([cols, rows], axis=1).astype(np.int32), owner[rows, cols],
-                    np.stack([b1[rows, cols], b2[rows, cols]], axis=1), int(overlaps))
+                    np.stack([b1[rows, cols], b2[rows, cols]], axis=1), overlaps)
 
 
 def texel_st(atlas: Atlas, face: np.ndarray, bary: np.ndarray) -> np.ndarray:

@@ -304,8 +304,9 @@ def f0_to_ior(f0: np.ndarray) -> np.ndarray:
 
 #: Specular fraction of the normal-incidence albedo, ``lobe / (lobe + diffuse)`` (luminance),
 #: over which the preview's metallic mask ramps from 0 to 1. Plastics and paints sit well below
-#: (the blob's red plastic 0.43, the DiLiGenT ball about 0.5); metals, whose diffuse part is a
-#: few per cent of their reflectance, above (the blob's gold 0.97).
+#: (fitted clusters: the blob's red plastic 0.40-0.49, its blue matte 0.15, the DiLiGenT ball
+#: 0.02); metals, whose diffuse part is a few per cent of their reflectance, above (the blob's
+#: gold 0.96-0.97).
 METAL_RAMP = (0.85, 0.95)
 
 

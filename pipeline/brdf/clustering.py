@@ -318,7 +318,7 @@ def _held_out_choice(held_out: "_State", states: list, margin: float) -> int:
 
     The whole sequence is scored, not each split on its own: an intermediate state (one
     material split off, the rest still merged) can predict held-out light worse than both its
-    neighbours (measured on the blob: 2 clusters 5x the one-BRDF error, 5 clusters 0.07x).
+    neighbours (measured on the blob: 2 and 3 clusters 5x the one-BRDF error, 4 clusters 0.07x).
     """
     errors = np.array([held_out.sse(params, assign) for params, assign in states])
     return int(np.flatnonzero(errors <= (1.0 + margin) * errors.min())[0])

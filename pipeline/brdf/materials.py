@@ -408,13 +408,12 @@ def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, sampl
             refit_evals=cfg.refit_evals, progress=lambda f: report("cluster", weight * f),
             validation=validation, validation_margin=cfg.validation_margin)
 
-    max_clusters = cfg.max_clusters
+    cap = None
     if cfg.materials is None and sample_shot is not None and cfg.cluster_folds > 1:
         parts = ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds)
         if parts is not None:
-            held_out = run(parts[0], max_clusters, validation=parts[1], weight=0.5)
-            max_clusters = held_out.params.shape[0]
-    return run((offsets, u, v, r), max_clusters), (max_clusters if max_clusters != cfg.max_clusters else None)
+            cap = run(parts[0], cfg.max_clusters, validation=parts[1], weight=0.5).params.shape[0]
+    return run((offsets, u, v, r), cap or cfg.max_clusters), cap
 
 
 def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot, n_samples, cfg, report,

@@ -433,8 +433,9 @@ def test_roughness_mapping_matches_the_lobe_half_width():
 
 
 def test_preview_colour_is_the_albedo_of_a_dielectric_and_the_lobe_of_a_metal():
-    """A plastic keeps pi rho_d as its colour and its lobe in ior; a gold-like texel (lobe 97 % of
-    its albedo) becomes metallic, coloured by its lobe albedo; the ramp between is linear."""
+    """A plastic keeps pi rho_d / (1 - F0) as its colour and its lobe in ior; a gold-like texel
+    (lobe 97 % of its albedo) becomes metallic, coloured by its lobe albedo; the ramp between is
+    linear."""
     n = 88.0
     lobe_albedo = np.array([0.887, 0.647, 0.313])
     cz = (lobe_albedo * (n + 2) / (2 * np.pi)) ** (1 / n)

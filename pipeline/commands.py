@@ -31,7 +31,7 @@ def _asset_file(path: Path) -> Path:
 
 
 # --------------------------------------------------------------------------- render
-def _parse_light(text: str, intensity: str | None):
+def parse_light(text: str, intensity: str | None):
     """``point:x,y,z`` or ``directional:x,y,z`` (+ ``--intensity r,g,b``) -> Light."""
     from .manifest import Light
 
@@ -49,14 +49,14 @@ def _parse_light(text: str, intensity: str | None):
 
 def _camera_file(path: Path):
     """A JSON file holding one manifest-v1 ``camera`` object -> Camera (validated like a manifest)."""
-    from .manifest import ManifestError, _Checker, _parse_camera
+    from .manifest import ManifestError, Checker, parse_camera
 
-    check = _Checker(Path(path))
+    check = Checker(Path(path))
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as error:
         raise ValueError(f"{path}: cannot read camera JSON: {error}") from None
-    camera = _parse_camera(check, data.get("camera", data) if isinstance(data, dict) else data, "camera.")
+    camera = parse_camera(check, data.get("camera", data) if isinstance(data, dict) else data, "camera.")
     if check.problems:
         raise ManifestError(check.problems)
     return camera
@@ -80,7 +80,7 @@ def _camera_and_light(args):
     else:
         raise ValueError("render: give --camera CAMERA.json or --manifest FILE --shot N")
     if args.light:
-        light = _parse_light(args.light, args.intensity)
+        light = parse_light(args.light, args.intensity)
     elif shot is not None:
         light = shot.light
     else:

@@ -126,7 +126,7 @@ class Capture:
 
 
 # --------------------------------------------------------------------------- validation helpers
-class _Checker:
+class Checker:
     """Collects problems with a location prefix instead of stopping at the first."""
 
     def __init__(self, path: Path):
@@ -191,7 +191,18 @@ class _Checker:
 
 
 # --------------------------------------------------------------------------- parsing
-def _parse_camera(check: _Checker, obj: Any, where: str) -> Camera | None:
+def parse_camera(check: Checker, obj: Any, where: str) -> Camera | None:
+    """A manifest-v1 camera object (also read by ``svbrdf render --camera`` and the lights stage).
+
+    Parameters
+    ----------
+    check : collects the problems, each prefixed with ``where`` (e.g. ``"shots[3].camera."``).
+    obj : the parsed JSON value.
+
+    Returns
+    -------
+    Camera, or None when ``obj`` has problems (they are in ``check``).
+    """
     if not isinstance(obj, dict):
         check.fail(where.rstrip("."), f"expected an object, got {obj!r}")
         return None
@@ -223,7 +234,7 @@ def _parse_camera(check: _Checker, obj: Any, where: str) -> Camera | None:
     return Camera(width, height, values["fx"], values["fy"], values["cx"], values["cy"], matrix, distortion)
 
 
-def _parse_matrix(check: _Checker, value: Any, where: str) -> np.ndarray | None:
+def _parse_matrix(check: Checker, value: Any, where: str) -> np.ndarray | None:
     if (not isinstance(value, (list, tuple)) or len(value) != 4
             or any(not isinstance(row, (list, tuple)) or len(row) != 4 for row in value)):
         check.fail(where, "expected a 4x4 row-major matrix (list of 4 rows of 4 numbers)")
@@ -243,7 +254,18 @@ def _parse_matrix(check: _Checker, value: Any, where: str) -> np.ndarray | None:
     return matrix
 
 
-def _parse_light(check: _Checker, obj: Any, where: str, default_intensity) -> Light | None:
+def parse_light(check: Checker, obj: Any, where: str, default_intensity) -> Light | None:
+    """A manifest-v1 light object: ``position`` (point) or ``direction`` (directional).
+
+    Parameters
+    ----------
+    check : collects the problems, each prefixed with ``where``.
+    obj : the parsed JSON value; default_intensity : the manifest's ``light_intensity`` (RGB).
+
+    Returns
+    -------
+    Light, or None when ``obj`` has problems (they are in ``check``).
+    """
     if not isinstance(obj, dict):
         check.fail(where.rstrip("."), f"expected an object, got {obj!r}")
         return None
@@ -274,7 +296,7 @@ def _parse_light(check: _Checker, obj: Any, where: str, default_intensity) -> Li
     return Light("directional", intensity, direction=direction / length)
 
 
-def _check_image_size(check: _Checker, path: Path, where: str, camera: Camera) -> None:
+def _check_image_size(check: Checker, path: Path, where: str, camera: Camera) -> None:
     from .imageio import ImageError, image_info
 
     try:
@@ -287,15 +309,15 @@ def _check_image_size(check: _Checker, path: Path, where: str, camera: Camera) -
                           f"{camera.width}x{camera.height}")
 
 
-def _parse_shot(check: _Checker, obj: Any, index: int, folder: Path, default_intensity,
+def _parse_shot(check: Checker, obj: Any, index: int, folder: Path, default_intensity,
                 allow_outside: bool, check_images: bool) -> Shot | None:
     where = f"shots[{index}]."
     if not isinstance(obj, dict):
         check.fail(f"shots[{index}]", f"expected an object, got {obj!r}")
         return None
     n = len(check.problems)
-    camera = _parse_camera(check, check.require(obj, "camera", where), f"{where}camera.") if "camera" in obj else check.require(obj, "camera", where)
-    light = _parse_light(check, obj["light"], f"{where}light.", default_intensity) if "light" in obj else check.require(obj, "light", where)
+    camera = parse_camera(check, check.require(obj, "camera", where), f"{where}camera.") if "camera" in obj else check.require(obj, "camera", where)
+    light = parse_light(check, obj["light"], f"{where}light.", default_intensity) if "light" in obj else check.require(obj, "light", where)
     exposure = 1.0
     if "exposure" in obj:
         exposure = check.number(obj["exposure"], f"{where}exposure", positive=True)
@@ -334,7 +356,7 @@ def parse_manifest(data: Any, path: Path, allow_outside_paths: bool = False,
 
     path = Path(path).resolve()
     folder = path.parent
-    check = _Checker(path)
+    check = Checker(path)
     if not isinstance(data, dict):
         raise ManifestError([f"{path}: top level must be a JSON object"])
     fmt = check.require(data, "format", "")

@@ -34,7 +34,7 @@ from pxr import Gf, Sdf
 from .. import imageio, usdio
 from ..acquisition import lights as calib
 from ..acquisition.hdr import Response
-from ..manifest import Light, _Checker, _parse_camera, _parse_light
+from ..manifest import Light, Checker, parse_camera, parse_light
 from ..runner import StageError, file_digest, stage_metrics
 
 NAME = "lights"
@@ -79,7 +79,7 @@ def _manifest_data(ctx) -> tuple[dict, Path]:
     return json.loads(path.read_text()), path
 
 
-def _images(check: _Checker, section: dict, where: str, folder: Path, shots: dict, allow_light: bool):
+def _images(check: Checker, section: dict, where: str, folder: Path, shots: dict, allow_light: bool):
     items = section.get("images")
     if not isinstance(items, list) or not items:
         check.fail(f"{where}.images", "expected a non-empty list of {image, shot, camera?, exposure?}")
@@ -96,8 +96,8 @@ def _images(check: _Checker, section: dict, where: str, folder: Path, shots: dic
         if shot is not None and shot not in shots:
             check.fail(f"{at}.shot", f"no shot with index {shot!r} (shots: 0..{max(shots)})")
             continue
-        camera = _parse_camera(check, item["camera"], f"{at}.camera.") if "camera" in item else None
-        light = _parse_light(check, item["light"], f"{at}.light.", np.ones(3)) if allow_light and "light" in item else None
+        camera = parse_camera(check, item["camera"], f"{at}.camera.") if "camera" in item else None
+        light = parse_light(check, item["light"], f"{at}.light.", np.ones(3)) if allow_light and "light" in item else None
         if shot is None and (camera is None or (allow_light and light is None)):
             check.fail(at, "needs 'shot', or its own 'camera'" + (" and 'light'" if allow_light else ""))
             continue
@@ -117,7 +117,7 @@ def parse_calibration(data: dict, manifest: Path, shots: dict) -> dict:
     dict with optional ``spheres`` (list of (centre, radius)), ``sphere_images``, and ``card``
     (dict: albedo (3,), centre, normal, radius, images, shots).
     """
-    check = _Checker(manifest)
+    check = Checker(manifest)
     section = data.get("calibration")
     result = {}
     if not isinstance(section, dict):

@@ -31,7 +31,7 @@ def _asset_file(path: Path) -> Path:
 
 
 # --------------------------------------------------------------------------- render
-def parse_light(text: str, intensity: str | None):
+def _light_option(text: str, intensity: str | None):
     """``point:x,y,z`` or ``directional:x,y,z`` (+ ``--intensity r,g,b``) -> Light."""
     from .manifest import Light
 
@@ -80,7 +80,7 @@ def _camera_and_light(args):
     else:
         raise ValueError("render: give --camera CAMERA.json or --manifest FILE --shot N")
     if args.light:
-        light = parse_light(args.light, args.intensity)
+        light = _light_option(args.light, args.intensity)
     elif shot is not None:
         light = shot.light
     else:

@@ -347,19 +347,21 @@ def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_pea
     # the pooled target's lobe mix at the fixed peak: where the texel says nothing, the ridge
     # keeps that mix (a plain ridge would shift every lobe weight by the same amount instead,
     # towards the widest and the narrowest lobes)
-    pooled_sum = target[:, lobes].sum(axis=1)
-    target = target.copy()
-    target[:, lobes] *= np.where(pooled_sum > 1e-9, want / np.maximum(pooled_sum, 1e-9), 0.0)[:, None]
-    empty = pooled_sum <= 1e-9
-    target[empty, lobes] = prior_l[empty, lobes]
+    target = _with_lobe_sum(target, want, prior_l)
     weights = pj.prior_solve(ata, atb, cluster, nbasis, target, strength, DIFFUSE_BASES, want, PEAK_PENALTY)
-    # the penalty holds the sum to ~1e-4: make it exact
+    return _with_lobe_sum(weights, want, prior_l)  # the penalty holds the sum to ~1e-4: make it exact
+
+
+def _with_lobe_sum(weights, want, fallback):
+    """``weights (L, B)`` with the lobe weights scaled to sum to ``want (L,)``; rows without lobe
+    weight take the lobe weights of ``fallback (L, B)``. Returns a new array."""
+    lobes = slice(DIFFUSE_BASES, weights.shape[1])
     have = weights[:, lobes].sum(axis=1)
-    scale = np.where(have > 1e-9, want / np.maximum(have, 1e-9), 0.0)
-    weights[:, lobes] *= scale[:, None]
-    none = have <= 1e-9
-    weights[none, lobes] = prior_l[none, lobes]
-    return weights
+    out = weights.copy()
+    out[:, lobes] *= np.where(have > 1e-9, want / np.maximum(have, 1e-9), 0.0)[:, None]
+    empty = have <= 1e-9
+    out[empty, lobes] = fallback[empty, lobes]
+    return out
 
 
 def _split_samples(offsets, keep):

@@ -107,25 +107,20 @@ def place_light(scene, light: dict, default_intensity):
     """The shot's light: a point light of radius 0, or a sun for a directional light."""
     intensity = np.array(light.get("intensity", default_intensity), dtype=np.float64)
     peak = float(intensity.max())
-    if "direction" in light:
-        # Sun strength is the irradiance on a surface facing it, as the manifest's directional
-        # intensity; the sun shines along its local -z, the manifest's direction points to it.
-        data = bpy.data.lights.new("heldout", "SUN")
-        data.energy = peak
-        data.angle = 0.0
-        rotation = mathutils.Vector(light["direction"]).to_track_quat("Z", "Y")
-    else:
-        data = bpy.data.lights.new("heldout", "POINT")
-        data.energy = peak * WATTS_PER_INTENSITY
-        data.shadow_soft_size = 0.0  # the capture's lights are points
-        rotation = None
+    directional = "direction" in light
+    data = bpy.data.lights.new("heldout", "SUN" if directional else "POINT")
     data.color = tuple(intensity / peak) if peak > 0 else (1.0, 1.0, 1.0)
     obj = bpy.data.objects.new("heldout_light", data)
-    if rotation is None:
-        obj.location = tuple(light["position"])
-    else:
+    if directional:
+        # Sun strength is the irradiance on a surface facing it, as the manifest's directional
+        # intensity; the sun shines along its local -z, the manifest's direction points to it.
+        data.energy, data.angle = peak, 0.0
         obj.rotation_mode = "QUATERNION"
-        obj.rotation_quaternion = rotation
+        obj.rotation_quaternion = mathutils.Vector(light["direction"]).to_track_quat("Z", "Y")
+    else:
+        data.energy = peak * WATTS_PER_INTENSITY
+        data.shadow_soft_size = 0.0  # the capture's lights are points
+        obj.location = tuple(light["position"])
     scene.collection.objects.link(obj)
 
 

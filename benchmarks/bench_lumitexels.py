@@ -117,7 +117,7 @@ def measure(manifest: Path, out: Path, density: float, depth_visibility: bool = 
     folder = ObjectFolder(out / "blob_big")
     shutil.rmtree(folder.path, ignore_errors=True)
     folder.path.mkdir(parents=True)
-    run_stage(folder, "capture", capture.Config(manifest=manifest), metrics=(1.0, "Z"))
+    run_stage(folder, "capture", capture.Config(manifest=manifest))
     run_stage(folder, "mesh")
     options = {"density": density, "depth_visibility": depth_visibility}
     if workers is not None:

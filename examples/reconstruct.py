@@ -1,9 +1,10 @@
 """Reconstruct a capture: manifest v1 in, USD asset with a spatially varying BRDF out.
 
-    python examples/reconstruct.py CAPTURE.json OUT [--materials N]
+    python examples/reconstruct.py CAPTURE.json OUT [--materials N] [--preset seed|sparse|lightstage]
 
-The same as ``svbrdf run CAPTURE.json -o OUT``, from Python: every stage, in order, each
-skipped when up to date.
+The same as ``svbrdf run CAPTURE.json -o OUT``, from Python: :func:`pipeline.reconstruct` runs
+every stage, in order, each skipped when up to date. Any stage's options can be given, as a
+config or a dict of fields (``fit={"materials": 3, "projection": "texture"}``).
 """
 from __future__ import annotations
 
@@ -11,23 +12,17 @@ import argparse
 import logging
 from pathlib import Path
 
-import pipeline  # noqa: F401  (registers the USD schema first)
-from pipeline.brdf.materials import MaterialFitConfig
-from pipeline.manifest import load_manifest
-from pipeline.runner import ObjectFolder, run_pipeline
-from pipeline.stages import capture as capture_stage
+import pipeline
 
 
-def reconstruct(manifest: Path, out: Path, materials: int | None = None) -> Path:
-    """Run the whole pipeline; returns the asset's USD file."""
-    capture = load_manifest(manifest)
-    folder = ObjectFolder(Path(out) / capture.name)
-    folder.path.mkdir(parents=True, exist_ok=True)
-    configs = {"capture": capture_stage.Config(manifest=capture.path),
-               "fit": MaterialFitConfig(materials=materials)}
-    for result in run_pipeline(folder, configs, metrics=(capture.meters_per_unit, "Z")):
-        print(f"{result['stage']:>11}: {result['status']}")
-    return folder.interface
+def print_stage(result: dict) -> None:
+    print(f"{result['stage']:>11}: {result['status']}")
+
+
+def reconstruct(manifest: Path, out: Path, materials: int | None = None, preset: str | None = None) -> Path:
+    """Run the whole pipeline; returns the asset's USD file (``OUT/<name>/<name>.usda``)."""
+    return pipeline.reconstruct(manifest, out, preset=preset, on_result=print_stage,
+                                fit={"materials": materials})
 
 
 if __name__ == "__main__":
@@ -36,5 +31,6 @@ if __name__ == "__main__":
     parser.add_argument("manifest", type=Path)
     parser.add_argument("out", type=Path)
     parser.add_argument("--materials", type=int, default=None)
+    parser.add_argument("--preset", default=None)
     args = parser.parse_args()
-    print(f"asset: {reconstruct(args.manifest, args.out, args.materials)}")
+    print(f"asset: {reconstruct(args.manifest, args.out, args.materials, args.preset)}")

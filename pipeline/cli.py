@@ -3,8 +3,8 @@
 ::
 
     svbrdf ingest CAPTURE.json -o OUT          validate the manifest, write OUT/<name>/ (capture + mesh layers)
-    svbrdf run CAPTURE.json -o OUT             ingest, then every stage in order (--fit-materials 3 ...)
-    svbrdf <stage> OUT/<name> [options]        run one stage (lumitexels, fit, asset, ...)
+    svbrdf run CAPTURE.json -o OUT             ingest, then every stage in order (--materials 3, --preset seed ...)
+    svbrdf <stage> OUT/<name> [options]        run one stage with any of its options (lumitexels, fit, asset, ...)
     svbrdf inspect OUT/<name>                  shots, lights, mesh, stages done and their key figures
     svbrdf render ASSET --camera ... --light ...   render the asset under a camera and light
     svbrdf evaluate ASSET HELDOUT.json -o DIR  relight under held-out shots, compare with photographs
@@ -16,12 +16,14 @@ import argparse
 import json
 import logging
 import sys
+import textwrap
 from pathlib import Path
 
 import pipeline  # noqa: F401  (registers the USD plugins before pxr opens anything)
 
 from . import progress
-from .configs import add_config_options, config_from_args
+from .commands import add_commands, print_result, short
+from .configs import add_config_options, add_field_option, config_from_args
 
 log = logging.getLogger("svbrdf")
 
@@ -39,41 +41,39 @@ def _input_errors():
 
 
 # --------------------------------------------------------------------------- commands
-def _ingest(args, stages=("capture", "mesh")) -> int:
-    from .manifest import load_manifest
-    from .runner import ObjectFolder, run_pipeline
-    from .stages import capture as capture_stage
+#: The stage options of ``svbrdf run``: (stage, field, option, metavar, help). Every other field
+#: is an expert knob, set per stage (``svbrdf fit OBJ --projection texture``), by a preset
+#: (``--preset``) or from Python (``pipeline.reconstruct(..., fit={...})``).
+RUN_OPTIONS = (
+    ("fit", "materials", "--materials", "N", "number of materials; None: found from the data"),
+    ("fit", "lobes", "--lobes", "K|auto", "Lafortune lobes per BRDF; auto: a second lobe where it helps"),
+    ("lumitexels", "density", "--density", "X",
+     "texture resolution: texels per best-view pixel (0.5: half as many texels)"),
+    ("lumitexels", "workers", "--workers", "N", "processes sampling the shots (the result is the same for any)"),
+)
 
-    capture = load_manifest(args.capture, allow_outside_paths=args.allow_outside_paths)
-    folder = ObjectFolder(Path(args.output) / capture.name)
-    folder.path.mkdir(parents=True, exist_ok=True)
-    configs = _stage_configs(args, capture_manifest=capture.path)
-    results = run_pipeline(folder, configs, force=args.force, stages=list(stages),
-                           metrics=(capture.meters_per_unit, configs["capture"].up_axis))
-    _print_results(results)
-    print(f"object: {folder.interface}")
+
+def _ingest(args) -> int:
+    from .api import ingest
+
+    interface = ingest(args.capture, args.output, force=args.force, up_axis=args.up_axis,
+                       allow_outside_paths=args.allow_outside_paths, on_result=print_result)
+    print(f"object: {interface}")
     return 0
 
 
 def _run(args) -> int:
-    from .runner import available_stages
-
-    return _ingest(args, stages=available_stages())
-
-
-def _stage_configs(args, capture_manifest=None) -> dict:
-    from .runner import available_stages, stage_module
+    from .api import reconstruct
 
     configs = {}
-    for name in available_stages():
-        module = stage_module(name)
-        overrides = {}
-        if name == "capture":
-            overrides = {"manifest": capture_manifest, "allow_outside_paths": args.allow_outside_paths}
-            if getattr(args, "up_axis", None):
-                overrides["up_axis"] = args.up_axis
-        configs[name] = config_from_args(module.Config, args, prefix=f"{name}-", **overrides)
-    return configs
+    for stage, name, *_ in RUN_OPTIONS:
+        value = getattr(args, f"{stage}_{name}", None)
+        if value is not None:
+            configs.setdefault(stage, {})[name] = value
+    interface = reconstruct(args.capture, args.output, preset=args.preset, force=args.force, up_axis=args.up_axis,
+                            allow_outside_paths=args.allow_outside_paths, on_result=print_result, **configs)
+    print(f"object: {interface}")
+    return 0
 
 
 def _one_stage(args) -> int:
@@ -84,18 +84,8 @@ def _one_stage(args) -> int:
     if not folder.interface.is_file():
         raise FileNotFoundError(f"{folder.path}: not an object folder (no {folder.interface.name}); run `svbrdf ingest` first")
     config = config_from_args(module.Config, args)
-    _print_results([run_stage(folder, args.command, config, force=args.force)])
+    print_result(run_stage(folder, args.command, config, force=args.force))
     return 0
-
-
-def _print_results(results: list[dict]) -> None:
-    for result in results:
-        figures = ", ".join(f"{k}={_short(v)}" for k, v in result["figures"].items() if not isinstance(v, (dict, list)))
-        print(f"{result['stage']:>11}: {result['status']:<14} {result['seconds']:7.1f} s  {figures}")
-
-
-def _short(value) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
 def _inspect(args) -> int:
@@ -121,7 +111,7 @@ def _inspect(args) -> int:
             print(f"  {name:<11} -")
             continue
         figures = record.get("figures", {})
-        text = ", ".join(f"{k}={_short(v)}" for k, v in sorted(figures.items()))
+        text = ", ".join(f"{k}={short(v)}" for k, v in sorted(figures.items()))
         print(f"  {name:<11} done  {text}")
     if args.json:
         print(json.dumps({name: folder.layer_record(name) for name in STAGE_ORDER}, indent=1, default=str))
@@ -137,6 +127,7 @@ def _common(parser: argparse.ArgumentParser, top: bool = False) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .presets import PRESETS
     from .runner import available_stages, stage_module
 
     parser = argparse.ArgumentParser(prog="svbrdf", description=__doc__.split("\n\n")[0],
@@ -144,9 +135,17 @@ def build_parser() -> argparse.ArgumentParser:
     _common(parser, top=True)
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    presets = "\n".join(textwrap.fill(preset.summary, 78, initial_indent=f"  {name:<11} ", subsequent_indent=" " * 14)
+                        for name, preset in PRESETS.items())
     for name, handler, help_text in (("ingest", _ingest, "validate a capture manifest and write the object's stage"),
                                      ("run", _run, "ingest, then run every stage in order")):
-        sub = commands.add_parser(name, help=help_text, description=help_text)
+        epilog = None
+        if name == "run":
+            epilog = (f"presets (--preset, docs/presets.md):\n{presets}\n\n"
+                      "Every stage's other options: svbrdf <stage> --help (svbrdf fit --help, ...);\n"
+                      "from Python: pipeline.reconstruct(capture, out, fit={...}).")
+        sub = commands.add_parser(name, help=help_text, description=help_text, epilog=epilog,
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
         sub.add_argument("capture", type=Path, help="capture manifest (svbrdf-capture/1 JSON)")
         sub.add_argument("-o", "--output", type=Path, required=True, help="output folder; the object goes to OUTPUT/<name>/")
         sub.add_argument("--force", action="store_true", help="redo stages even when up to date")
@@ -154,9 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
                          help="accept image/mesh paths that leave the manifest's folder")
         sub.add_argument("--up-axis", choices=("Y", "Z"), default=None, help="stage upAxis metadata (default Z)")
         _common(sub)
-        for stage_name in (["mesh"] if name == "ingest" else available_stages()):
-            if stage_name != "capture":
-                add_config_options(sub, stage_module(stage_name).Config, prefix=f"{stage_name}-")
+        if name == "run":
+            sub.add_argument("--preset", choices=tuple(PRESETS), default=None,
+                             help="settings for a kind of capture (below); the options given here win over it")
+            for stage_name, field_name, option, metavar, text in RUN_OPTIONS:
+                add_field_option(sub, stage_module(stage_name).Config, field_name, option=option,
+                                 dest=f"{stage_name}_{field_name}", metavar=metavar, help=text)
         sub.set_defaults(handler=handler)
 
     for name in available_stages():
@@ -177,15 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--json", action="store_true", help="also print every stage's record as JSON")
     _common(sub)
     sub.set_defaults(handler=_inspect)
-    _add_optional_commands(commands)
+    add_commands(commands, _common)  # render / evaluate / report / synth / demo (pipeline/commands.py)
     return parser
-
-
-def _add_optional_commands(commands) -> None:
-    """render / evaluate / report / synth / demo (pipeline/commands.py)."""
-    from .commands import add_commands
-
-    add_commands(commands, _common)
 
 
 def _configure_logging(args) -> None:

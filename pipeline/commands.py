@@ -1,6 +1,8 @@
 """The ``svbrdf`` commands beyond the stages: render, evaluate, synth, report and demo.
 
-Thin: each parses its options and calls one library function.
+Thin: each parses its options and calls one library function. Also the one-line print of a
+stage's result that every command running stages uses (:func:`print_result`). Imports nothing
+of :mod:`pipeline.cli` (which imports this module).
 """
 from __future__ import annotations
 
@@ -13,8 +15,20 @@ import numpy as np
 
 from . import progress
 from .configs import add_config_options, config_from_args
+from .synth import SynthConfig
 
 log = logging.getLogger("svbrdf")
+
+
+def print_result(result: dict) -> None:
+    """One line per stage run: name, status, seconds and its scalar figures."""
+    figures = ", ".join(f"{k}={short(v)}" for k, v in result["figures"].items() if not isinstance(v, (dict, list)))
+    print(f"{result['stage']:>11}: {result['status']:<14} {result['seconds']:7.1f} s  {figures}", flush=True)
+
+
+def short(value) -> str:
+    """A figure for a one-line summary (floats to 4 significant digits)."""
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
 def _asset_file(path: Path) -> Path:
@@ -120,7 +134,7 @@ def _report(args) -> int:
 
 # --------------------------------------------------------------------------- synth
 def _synth(args) -> int:
-    from .synth import SynthConfig, write_capture
+    from .synth import write_capture
 
     config = config_from_args(SynthConfig, args)
     config.validate()
@@ -130,34 +144,36 @@ def _synth(args) -> int:
 
 
 # --------------------------------------------------------------------------- demo
+#: The demo's synthetic capture (``svbrdf demo``, ``make demo``): 32 views (9 samples per
+#: lumitexel; the former 20 views of 192^2 gave 5.8 and relit at 0.203 with the defaults).
+DEMO_CAPTURE = SynthConfig(shape="blob", shots=32, heldout=8, width=160, height=160, materials=3)
+#: Fit options the demo turns on (off by default until same-coloured twins are segmented, see
+#: docs/stages.md): on this capture relighting 0.051 with them, 1.19 without (one held-out
+#: shot with a firefly at 9.3: the lobe dead in the blue channel, compensated by diffuse).
+DEMO_FIT = {"revive_dead_lobes": True, "conserve_energy": True}
+
+
 def run_demo(out: Path, force: bool = False, synth_config=None, materials: int | None = None) -> dict:
-    """The main job, end to end, on a capture made here: synth -> run -> evaluate -> report.
+    """The main job, end to end, on a capture made here: synth -> reconstruct -> evaluate -> report.
 
     Returns
     -------
     dict with ``asset``, ``report``, ``evaluation`` paths and the figures.
     """
-    from .cli import main as cli_main
+    from .api import reconstruct
     from .evaluate import evaluate_asset
     from .report import write_report
-    from .synth import SynthConfig, write_capture
+    from .synth import write_capture
 
     out = Path(out).resolve()
-    config = synth_config or SynthConfig(shape="blob", shots=20, heldout=4, width=192, height=192, materials=3)
+    config = synth_config or DEMO_CAPTURE
     capture_dir = out / "capture"
     manifest = capture_dir / "capture.json"
     if force or not manifest.is_file():
         log.info("demo: writing a synthetic capture to %s", capture_dir)
         manifest = write_capture(capture_dir, config)
-    argv = ["run", str(manifest), "-o", str(out / "assets")]
-    if materials:
-        argv += ["--fit-materials", str(materials)]
-    if force:
-        argv.append("--force")
-    if cli_main(argv) != 0:
-        raise RuntimeError("demo: the pipeline failed (see above)")
-    name = json.loads(manifest.read_text())["name"]
-    asset = out / "assets" / name / f"{name}.usda"
+    asset = reconstruct(manifest, out / "assets", force=force, on_result=print_result,
+                        fit={**DEMO_FIT, **({"materials": materials} if materials else {})})
     evaluation = evaluate_asset(asset, capture_dir / "heldout.json", out / "evaluation", progress=not progress.QUIET)
     report = write_report(asset.parent, out / "evaluation")
     return {"asset": asset, "report": report, "evaluation": out / "evaluation" / "evaluate.json",
@@ -175,8 +191,6 @@ def _demo(args) -> int:
 # --------------------------------------------------------------------------- registration
 def add_commands(commands, common) -> None:
     """Register render, evaluate, report, synth and demo on the ``svbrdf`` parser."""
-    from .synth import SynthConfig
-
     sub = commands.add_parser("render", help="render an asset under a camera and light (linear EXR)")
     sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
     sub.add_argument("--camera", type=Path, help="JSON file with a manifest-v1 camera object (width, height, fx, fy, cx, cy, world_to_camera)")

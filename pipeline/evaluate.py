@@ -105,6 +105,35 @@ def psnr(render: np.ndarray, photo: np.ndarray, mask: np.ndarray) -> float:
     return math.inf if mse == 0 else 10.0 * math.log10(peak * peak / mse)
 
 
+def brightness_ratios(render: np.ndarray, photo: np.ndarray, coverage: np.ndarray) -> tuple[float, float]:
+    """How much brighter the render's brightest pixels are than the photograph's.
+
+    A render may miss light, but it must not show light its photograph does not: a firefly (a
+    texel whose BRDF explodes under a light it never saw) makes the first ratio large, a blotch
+    (a lobe no sample constrained) the second.
+
+    Parameters
+    ----------
+    render, photo : (h, w, 3) float, in the photograph's units (render already clipped like it).
+    coverage : (h, w) bool, the object is seen at the pixel centre.
+
+    Returns
+    -------
+    (max ratio, 99.9th-percentile ratio) of the channel sums over covered pixels; nan when
+    nothing is covered or the photograph is black there.
+    """
+    covered = np.asarray(coverage, dtype=bool)
+    if not covered.any():
+        return math.nan, math.nan
+    rendered = np.asarray(render, dtype=np.float64).sum(axis=2)[covered]
+    observed = np.asarray(photo, dtype=np.float64).sum(axis=2)[covered]
+    ratios = []
+    for statistic in (np.max, lambda values: np.percentile(values, 99.9)):
+        reference = float(statistic(observed))
+        ratios.append(float(statistic(rendered)) / reference if reference > 0 else math.nan)
+    return ratios[0], ratios[1]
+
+
 def clip_like_photo(render: np.ndarray, level: float, colour_space: str) -> np.ndarray:
     """Clip a linear render ``(h, w, 3)`` at the photograph's clip ``level`` in file units.
 
@@ -217,11 +246,13 @@ def evaluate_shot(asset, geometry, shot, capture, out_dir: Path, supersampling: 
     write_image(out_dir / f"{stem}_coverage.png", coverage.astype(np.uint8) * np.uint8(255), "uint8")
     error = relight_error(clipped, photo, coverage, floor, block)
     interior = interior_mask(photo, coverage, floor)
+    ratio_max, ratio_p999 = brightness_ratios(clipped, photo, coverage)
     label = f"{shot.name}  error {error:.4f}"
     write_image(out_dir / f"{stem}_compare.png", comparison_image(photo, clipped, coverage, label), "uint8")
     return {"shot": shot.name, "image": str(shot.images[0]), "relight_error": error,
             "psnr": psnr(clipped, photo, interior),
             "interior_blocks": int(interior_blocks(photo, coverage, floor, block).sum()),
+            "brightness_ratio_max": ratio_max, "brightness_ratio_p999": ratio_p999,
             "render": f"{stem}.exr" if renders is None else str(Path(renders) / f"{stem}.exr"),
             "coverage": f"{stem}_coverage.png", "compare": f"{stem}_compare.png",
             "seconds": round(seconds, 4)}
@@ -241,6 +272,11 @@ def _finite_mean(values) -> float:
     return float(np.mean(finite)) if finite else math.nan
 
 
+def _finite_max(values) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.max(finite)) if finite else math.nan
+
+
 def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Path, out_dir: str | Path,
                    supersampling: int = 2, progress: bool = True, renders: str | Path | None = None) -> dict:
     """Relighting error of an asset on every shot of a (held-out) manifest.
@@ -258,7 +294,8 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
     Returns
     -------
     dict, also written as ``out_dir/evaluate.json``: ``shots`` (per shot: relight_error, psnr,
-    interior_blocks, file names), ``mean_relight_error``, ``mean_psnr``, inputs and settings.
+    interior_blocks, brightness ratios, file names), ``mean_relight_error``, ``mean_psnr``, the worst
+    brightness ratios (:func:`brightness_ratios`), inputs and settings.
     """
     from .manifest import load_manifest
     from .progress import progress as progress_bar
@@ -279,7 +316,10 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
               "renders": str(Path(renders).resolve()) if renders is not None else None,
               "supersampling": int(supersampling), "floor": FLOOR, "block": BLOCK,
               "mean_relight_error": _finite_mean(s["relight_error"] for s in shots),
-              "mean_psnr": _finite_mean(s["psnr"] for s in shots), "shots": shots}
+              "mean_psnr": _finite_mean(s["psnr"] for s in shots),
+              "worst_brightness_ratio_max": _finite_max(s["brightness_ratio_max"] for s in shots),
+              "worst_brightness_ratio_p999": _finite_max(s["brightness_ratio_p999"] for s in shots),
+              "shots": shots}
     path = out_dir / "evaluate.json"
     temporary = path.with_suffix(".json.tmp")
     temporary.write_text(json.dumps(report, indent=1, allow_nan=True))

@@ -3,12 +3,16 @@
 Every photograph enters the pipeline through :func:`read_linear`: decoded from the manifest's
 ``color_space`` (which wins over whatever the file's metadata claims: the DiLiGenT PNGs say sRGB
 but are linear) into the linear working space, once, as float32. Every image the pipeline writes
-goes through :func:`write_image` (atomic: temporary file, then rename).
+goes through :func:`write_image` (atomic: temporary file, then rename), with no wall-clock
+metadata: the same pixels give the same bytes (:data:`DETERMINISTIC_METADATA`,
+:func:`pin_tiff_dates` for the files ``make_texture`` writes).
 """
 from __future__ import annotations
 
 import functools
 import os
+import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +23,10 @@ import numpy as np
 OCIO_CONFIG = "cg-config-v2.2.0_aces-v1.3_ocio-v2.4"
 #: Default linear working space of the pipeline.
 WORKING_SPACE = "lin_rec709"
+#: Header attributes :func:`write_image` pins so that the same pixels give the same bytes. OIIO's
+#: EXR and TIFF writers stamp ``DateTime`` with the wall clock unless the spec sets it; an empty
+#: value makes them write none (EXR) or an empty tag (TIFF). PNG writes no time of its own.
+DETERMINISTIC_METADATA = {"DateTime": ""}
 
 
 class ImageError(ValueError):
@@ -103,7 +111,9 @@ def read_raw(path: str | Path) -> tuple[np.ndarray, ImageInfo]:
     buf = oiio.ImageBuf(str(path))
     pixels = buf.get_pixels(oiio.FLOAT)
     if buf.has_error or pixels is None:
-        raise ImageError(f"{path}: cannot decode image: {buf.geterror()}")
+        # OIIO repeats a message per failed read (one per chunk); one line each, once.
+        lines = dict.fromkeys(line.strip() for line in buf.geterror().splitlines() if line.strip())
+        raise ImageError(f"{path}: cannot decode image (truncated or corrupt?): {'; '.join(lines)}")
     pixels = np.asarray(pixels, dtype=np.float32).reshape(info.height, info.width, -1)
     if pixels.shape[2] == 1:
         pixels = np.repeat(pixels, 3, axis=2)
@@ -158,6 +168,8 @@ def write_image(path: str | Path, pixels: np.ndarray, dtype: str = "float") -> P
     formats = {"float": oiio.FLOAT, "half": oiio.HALF, "uint8": oiio.UINT8, "uint16": oiio.UINT16}
     height, width, channels = array.shape
     spec = oiio.ImageSpec(width, height, channels, formats[dtype])
+    for name, value in DETERMINISTIC_METADATA.items():
+        spec.attribute(name, value)
     if path.suffix.lower() == ".exr":
         spec.attribute("compression", "zip")
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
@@ -175,5 +187,57 @@ def write_image(path: str | Path, pixels: np.ndarray, dtype: str = "float") -> P
             raise ImageError(f"{path}: write failed: {out.geterror()}")
     finally:
         out.close()
+    os.replace(temporary, path)
+    return path
+
+
+#: TIFF tags holding a date: ``DateTime`` (in every directory) and, in the Exif directory,
+#: ``DateTimeOriginal`` and ``DateTimeDigitized``.
+_TIFF_DATE_TAGS = (306, 36867, 36868)
+_TIFF_EXIF_IFD, _TIFF_XMP = 34665, 700
+#: The TIFF / Exif spelling of an unknown date (blanks, colons kept): same length, so the
+#: file's layout is unchanged.
+_UNKNOWN_DATE = b"    :  :     :  :  "
+_XMP_DATE = re.compile(rb'\sxmp:(?:Create|Modify|Metadata)Date="[^"]*"')
+
+
+def pin_tiff_dates(path: str | Path) -> Path:
+    """Blank, in place, the dates a TIFF writer stamped with the wall clock.
+
+    For files OIIO writes that :func:`write_image` cannot configure: ``make_texture`` stamps
+    ``DateTime`` (and the XMP ``CreateDate``) on every MIP level whatever the config says. Every
+    directory's ``DateTime`` and the Exif dates become the unknown date, and the XMP date
+    attributes become blanks (the packet stays well-formed, the file keeps its size and layout).
+
+    Raises
+    ------
+    ImageError naming the file when it is not a classic (not Big-) TIFF file.
+    """
+    path = Path(path)
+    data = bytearray(path.read_bytes())
+    order = {b"II": "<", b"MM": ">"}.get(bytes(data[:2]))
+    if order is None or len(data) < 8 or struct.unpack_from(order + "H", data, 2)[0] != 42:
+        raise ImageError(f"{path}: not a classic TIFF file, cannot pin its dates")
+    pending, seen = [struct.unpack_from(order + "I", data, 4)[0]], set()
+    while pending:
+        directory = pending.pop()
+        if directory == 0 or directory in seen:
+            continue
+        seen.add(directory)
+        (count,) = struct.unpack_from(order + "H", data, directory)
+        for k in range(count):
+            entry = directory + 2 + 12 * k
+            tag, kind, n, value = struct.unpack_from(order + "HHII", data, entry)
+            where = value if n > 4 else entry + 8  # one-byte types: inline up to 4 bytes
+            if tag in _TIFF_DATE_TAGS and kind == 2 and n == len(_UNKNOWN_DATE) + 1:
+                data[where:where + n - 1] = _UNKNOWN_DATE
+            elif tag == _TIFF_EXIF_IFD:
+                pending.append(value)
+            elif tag == _TIFF_XMP and kind in (1, 7):
+                packet = bytes(data[where:where + n])
+                data[where:where + n] = _XMP_DATE.sub(lambda match: b" " * len(match.group()), packet)
+        pending.append(struct.unpack_from(order + "I", data, directory + 2 + 12 * count)[0])
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+    temporary.write_bytes(data)
     os.replace(temporary, path)
     return path

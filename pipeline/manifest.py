@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -296,21 +297,52 @@ def parse_light(check: Checker, obj: Any, where: str, default_intensity) -> Ligh
     return Light("directional", intensity, direction=direction / length)
 
 
-def _check_image_size(check: Checker, path: Path, where: str, camera: Camera) -> None:
-    from .imageio import ImageError, image_info
+#: Threads that decode a manifest's images at once (each holds one decoded image).
+DECODE_WORKERS = min(os.cpu_count() or 1, 8)
+
+#: Files this process decoded without error, by (path, size, modification time in ns): the
+#: command line validates a manifest before it writes anything and the capture stage again when
+#: it runs; the second pass need not decode the same unchanged files again (~20 ms per 512² EXR).
+_DECODED: set[tuple[str, int, int]] = set()
+
+
+def _image_problem(path: Path, camera: Camera) -> str | None:
+    """What is wrong with one image of a shot, or None: an unreadable header, a size other than
+    the camera's, or pixels that do not decode (a truncated EXR keeps a valid header: only
+    decoding finds it)."""
+    from .imageio import ImageError, image_info, read_raw
 
     try:
         info = image_info(path)
+        if (info.width, info.height) != (camera.width, camera.height):
+            return (f"image {path.name} is {info.width}x{info.height} but the camera says "
+                    f"{camera.width}x{camera.height}")
+        stat = path.stat()
+        key = (str(path), stat.st_size, stat.st_mtime_ns)
+        if key not in _DECODED:
+            read_raw(path)
+            _DECODED.add(key)
     except ImageError as error:
-        check.fail(where, str(error))
-        return
-    if (info.width, info.height) != (camera.width, camera.height):
-        check.fail(where, f"image {path.name} is {info.width}x{info.height} but the camera says "
-                          f"{camera.width}x{camera.height}")
+        return str(error)
+    return None
+
+
+def _check_images(check: Checker, images: list[tuple[str, Path, Camera]]) -> None:
+    """Check every ``(key, file, camera)`` of ``images``, in threads (OpenImageIO decodes without
+    the GIL), and record each problem under its key, in manifest order."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=DECODE_WORKERS) as pool:
+        problems = list(pool.map(lambda item: _image_problem(item[1], item[2]), images))
+    for (where, _path, _camera), problem in zip(images, problems):
+        if problem is not None:
+            check.fail(where, problem)
 
 
 def _parse_shot(check: Checker, obj: Any, index: int, folder: Path, default_intensity,
-                allow_outside: bool, check_images: bool) -> Shot | None:
+                allow_outside: bool, images: list) -> Shot | None:
+    """One shot; its image files, with their keys and camera, are appended to ``images`` for
+    :func:`_check_images`."""
     where = f"shots[{index}]."
     if not isinstance(obj, dict):
         check.fail(f"shots[{index}]", f"expected an object, got {obj!r}")
@@ -326,8 +358,8 @@ def _parse_shot(check: Checker, obj: Any, index: int, folder: Path, default_inte
         check.fail(f"shots[{index}]", "needs exactly one of 'image' or 'brackets'")
     elif "image" in obj:
         image = check.file(obj["image"], f"{where}image", folder, allow_outside)
-        if image is not None and isinstance(camera, Camera) and check_images:
-            _check_image_size(check, image, f"{where}image", camera)
+        if image is not None and isinstance(camera, Camera):
+            images.append((f"{where}image", image, camera))
     else:
         items = obj["brackets"]
         if not isinstance(items, list) or not items:
@@ -340,8 +372,8 @@ def _parse_shot(check: Checker, obj: Any, index: int, folder: Path, default_inte
                     continue
                 path = check.file(item["image"], f"{bw}image", folder, allow_outside) if "image" in item else check.require(item, "image", bw)
                 value = check.number(item["exposure"], f"{bw}exposure", positive=True) if "exposure" in item else check.require(item, "exposure", bw)
-                if isinstance(path, Path) and isinstance(camera, Camera) and check_images:
-                    _check_image_size(check, path, f"{bw}image", camera)
+                if isinstance(path, Path) and isinstance(camera, Camera):
+                    images.append((f"{bw}image", path, camera))
                 if isinstance(path, Path) and value is not None:
                     brackets.append(Bracket(path, value))
     if len(check.problems) > n:
@@ -379,15 +411,17 @@ def parse_manifest(data: Any, path: Path, allow_outside_paths: bool = False,
     if "saturation" in data:
         saturation = check.number(data["saturation"], "saturation", positive=True)
     shots_data = check.require(data, "shots", "")
-    shots = []
+    shots, images = [], []
     if shots_data is not None:
         if not isinstance(shots_data, list) or not shots_data:
             check.fail("shots", "expected a non-empty list of shots")
         else:
             for index, item in enumerate(shots_data):
-                shot = _parse_shot(check, item, index, folder, default_intensity, allow_outside_paths, check_images)
+                shot = _parse_shot(check, item, index, folder, default_intensity, allow_outside_paths, images)
                 if shot is not None:
                     shots.append(shot)
+    if check_images:
+        _check_images(check, images)
     if isinstance(mesh, Path):
         from .geometry.mesh import MeshError, load_mesh
 
@@ -408,7 +442,9 @@ def load_manifest(path: str | Path, allow_outside_paths: bool = False, check_ima
     ----------
     path : the manifest JSON file.
     allow_outside_paths : accept image/mesh paths that leave the manifest's folder.
-    check_images : open every image header to check it exists, is readable and matches its camera.
+    check_images : decode every image (in threads), so that a file that is missing, unreadable,
+        truncated or of another size than its camera is refused here, not halfway through a
+        stage. False checks only that the files exist.
 
     Raises
     ------

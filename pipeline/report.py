@@ -131,7 +131,10 @@ def write_report(object_folder: str | Path, evaluation_dir: str | Path | None = 
     write_image(pictures / "weights.png", np.round(weights * 255).astype(np.uint8), "uint8")
 
     sections = [f"<h1>{html.escape(folder.name)}</h1>", "<h2>Fit (the seed's Table 1)</h2>", _table(report)]
-    timings = report.get("timings", {})
+    from .stages.fit import TIMINGS_FILE
+
+    timings_file = folder.path / TIMINGS_FILE  # apart from report.json: run-to-run seconds
+    timings = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
     if timings:
         sections.append("<p>Seconds per step: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + "</p>")
     sections += ["<h2>Error against the number of clusters</h2>", error_plot_svg(report.get("rms_by_cluster_count", [])),

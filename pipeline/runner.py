@@ -2,7 +2,8 @@
 
 An object's folder ``OUT/<name>/`` (ASWF asset structure)::
 
-    <name>.usda        asset interface: defaultPrim /<name>, kind component, payload -> payload.usda
+    <name>.usda        asset interface: defaultPrim /<name>, kind component, payload -> payload.usda,
+                       variant set ``rig`` (``off`` by default: the capture's cameras and lights)
     payload.usda       sublayers every stage layer that has run, strongest (latest stage) first
     <stage>.usda       one layer per stage (capture, mesh, hdr, ..., lumitexels, fit, asset)
     data/<stage>/      that stage's data files (numpy arrays), referenced from its layer
@@ -38,10 +39,12 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from pxr import Sdf, Usd, UsdGeom
 
 from . import usdio
+from .errors import StageError  # defined without USD, for the numeric core; runner.StageError is the contract's name
 
 log = logging.getLogger("svbrdf")
 
@@ -51,8 +54,11 @@ PAYLOAD = "payload.usda"
 DIGEST_FILE = ".digest"
 
 
-class StageError(RuntimeError):
-    """A stage that cannot run (missing upstream stage, bad data); the message says what to do."""
+class StageMetrics(NamedTuple):
+    """The numbers every stage of an object shares (USD stage metadata), on :class:`StageContext`."""
+
+    meters_per_unit: float
+    up_axis: str
 
 
 def stage_module(name: str):
@@ -70,8 +76,32 @@ def available_stages() -> list[str]:
     return [name for name in STAGE_ORDER if stage_module(name) is not None]
 
 
-def config_to_dict(config) -> dict:
-    """A config dataclass as JSON-ready values (paths and tuples turned into str and lists)."""
+#: Field-metadata key marking a config field as execution-only (see :func:`execution_field`).
+EXECUTION = "svbrdf:execution"
+
+
+def execution_field(default, **kwargs) -> dataclasses.Field:
+    """A config field that says how a stage runs, never what it computes (workers, batch sizes).
+
+    Such a field stays out of the stage's digest and its recorded config, so an object folder
+    moved to a machine with another core count is still up to date and its layers' bytes do not
+    name the machine. A field may be marked only when every value gives bit-identical output;
+    a test shows it for each marked field.
+    """
+    return dataclasses.field(default=default, metadata={**kwargs.pop("metadata", {}), EXECUTION: True}, **kwargs)
+
+
+def is_execution_field(config_field: dataclasses.Field) -> bool:
+    """Whether a dataclass field was declared with :func:`execution_field`."""
+    return bool(config_field.metadata.get(EXECUTION, False))
+
+
+def config_to_dict(config, execution: bool = True) -> dict:
+    """A config dataclass as JSON-ready values (paths and tuples turned into str and lists).
+
+    ``execution=False`` leaves out the execution-only fields (:func:`execution_field`): what the
+    digest and the layer's record hold, the fields that decide the result.
+    """
     def plain(value):
         if isinstance(value, Path):
             return str(value)
@@ -80,7 +110,8 @@ def config_to_dict(config) -> dict:
         if isinstance(value, dict):
             return {k: plain(v) for k, v in value.items()}
         return value
-    return {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(config)}
+    return {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(config)
+            if execution or not is_execution_field(f)}
 
 
 def file_digest(path: Path) -> str:
@@ -121,11 +152,18 @@ class ObjectFolder:
     def done_stages(self) -> list[str]:
         return [name for name in STAGE_ORDER if self.layer(name).is_file()]
 
-    def open_stage(self) -> Usd.Stage:
-        """The composed object stage (interface with its payload loaded)."""
+    def open_stage(self, rig: bool = True) -> Usd.Stage:
+        """The composed object stage (interface with its payload loaded).
+
+        Parameters
+        ----------
+        rig : select the interface's ``rig`` variant ``on`` (in the session layer), so the
+            capture's cameras and lights (``usdio.read_shots``) are there; False gives the
+            published view, as a user's import sees it (rig off).
+        """
         if not self.interface.is_file():
             raise StageError(f"{self.path}: not an object folder (no {self.interface.name}); run `svbrdf ingest` first")
-        return Usd.Stage.Open(str(self.interface))
+        return usdio.select_rig(Usd.Stage.Open(str(self.interface)), rig)
 
 
 def write_layer_atomically(layer: Sdf.Layer, path: Path) -> None:
@@ -155,6 +193,9 @@ def write_asset_structure(folder: ObjectFolder, meters_per_unit: float, up_axis:
     stage.SetDefaultPrim(root)
     Usd.ModelAPI(root).SetKind("component")
     root.GetPayloads().AddPayload(f"./{PAYLOAD}")
+    # The capture rig (a camera and a light per shot) is provenance, not part of the component:
+    # off by default so an import does not light the user's scene, `rig = "on"` brings it back.
+    usdio.author_rig_variants(stage, name)
     UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
     UsdGeom.SetStageUpAxis(stage, up_axis)
     interface.documentation = f"{name}: asset interface (svbrdf-pipeline). Stages: {', '.join(folder.done_stages())}"
@@ -177,6 +218,8 @@ class StageContext:
     stage_name : this stage's name.
     stage : ``Usd.Stage`` composing the upstream layers, edit target = this stage's new layer.
     layer : the new (anonymous) layer; saved as ``<stage_name>.usda`` when ``run`` returns.
+    metrics : the object's :class:`StageMetrics` (metersPerUnit, upAxis), read from its capture
+        layer; the capture stage, which has none yet, sets them from the manifest.
     """
 
     folder: ObjectFolder
@@ -187,10 +230,21 @@ class StageContext:
     _module: object = None
     _staging: dict = field(default_factory=dict)
     _staged_files: dict = field(default_factory=dict)
+    _metrics: StageMetrics | None = None
 
     @property
     def name(self) -> str:
         return self.folder.name
+
+    @property
+    def metrics(self) -> StageMetrics:
+        if self._metrics is None:
+            raise StageError(f"{self.folder.path}: no capture layer; run `svbrdf ingest` first")
+        return self._metrics
+
+    @metrics.setter
+    def metrics(self, value) -> None:
+        self._metrics = StageMetrics(float(value[0]), str(value[1]))
 
     def output_dir(self, relative: str | None = None) -> Path:
         """The staging folder standing in for ``relative`` (default ``data/<stage>``) until commit."""
@@ -236,8 +290,10 @@ def upstream_stages(folder: ObjectFolder, name: str) -> list[str]:
 
 
 def compute_digest(module, config, upstream_records: list[dict], fingerprint: str) -> str:
+    """Digest of what decides a stage's output: stage, version, the result-changing config
+    fields (not the execution-only ones), the upstream digests and the stage's fingerprint."""
     payload = json.dumps({"stage": module.NAME, "version": getattr(module, "VERSION", 1),
-                          "config": config_to_dict(config),
+                          "config": config_to_dict(config, execution=False),
                           "upstream": [record.get("digest") for record in upstream_records],
                           "fingerprint": fingerprint}, sort_keys=True, default=str)
     return hashlib.blake2b(payload.encode(), digest_size=16).hexdigest()
@@ -261,17 +317,16 @@ def output_dirs(module) -> tuple[str, ...]:
     return tuple(getattr(module, "OUTPUT_DIRS", (f"data/{module.NAME}",)))
 
 
-def _input_stage(folder: ObjectFolder, upstream: list[str], meters_per_unit: float, up_axis: str):
+def _input_stage(folder: ObjectFolder, upstream: list[str]):
     root = Sdf.Layer.CreateAnonymous(".usda")
     new_layer = Sdf.Layer.CreateAnonymous(".usda")
-    _set_metrics(new_layer, meters_per_unit, up_axis)
     root.subLayerPaths = [new_layer.identifier] + [str(folder.layer(s)) for s in reversed(upstream)]
     stage = Usd.Stage.Open(root)
     stage.SetEditTarget(Usd.EditTarget(new_layer))
     return stage, new_layer
 
 
-def _commit(ctx: StageContext, module, digest: str, record: dict, meters_per_unit: float, up_axis: str) -> None:
+def _commit(ctx: StageContext, module, digest: str, record: dict) -> None:
     """Move staged folders into place, then the layer, then rewrite payload and interface."""
     trash = []
     for relative in output_dirs(module):
@@ -289,6 +344,8 @@ def _commit(ctx: StageContext, module, digest: str, record: dict, meters_per_uni
     for relative, staged in ctx._staged_files.items():
         if staged.exists():
             os.replace(staged, ctx.folder.path / relative)
+    meters_per_unit, up_axis = ctx.metrics
+    _set_metrics(ctx.layer, meters_per_unit, up_axis)
     ctx.layer.customLayerData = {"svbrdf": record}
     ctx.layer.documentation = f"svbrdf-pipeline stage '{module.NAME}' (version {getattr(module, 'VERSION', 1)})"
     write_layer_atomically(ctx.layer, ctx.folder.layer(module.NAME))
@@ -297,17 +354,16 @@ def _commit(ctx: StageContext, module, digest: str, record: dict, meters_per_uni
         shutil.rmtree(old, ignore_errors=True)
 
 
-def stage_metrics(folder: ObjectFolder) -> tuple[float, str]:
+def stage_metrics(folder: ObjectFolder) -> StageMetrics:
     """metersPerUnit and upAxis of an existing object (from its capture layer)."""
     layer = Sdf.Layer.FindOrOpen(str(folder.layer("capture")))
     if layer is None:
         raise StageError(f"{folder.path}: no capture layer; run `svbrdf ingest` first")
     info = layer.pseudoRoot
-    return float(info.GetInfo("metersPerUnit") or 1.0), str(info.GetInfo("upAxis") or "Z")
+    return StageMetrics(float(info.GetInfo("metersPerUnit") or 1.0), str(info.GetInfo("upAxis") or "Z"))
 
 
-def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False,
-              metrics: tuple[float, str] | None = None) -> dict:
+def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False) -> dict:
     """Run one stage on an object folder (skipped when up to date and not forced).
 
     Returns
@@ -318,12 +374,12 @@ def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False,
     if module is None:
         raise StageError(f"unknown stage {name!r}; stages: {', '.join(available_stages())}")
     config = config if config is not None else module.Config()
-    meters_per_unit, up_axis = metrics or stage_metrics(folder)
     upstream = upstream_stages(folder, name)
     records = [folder.layer_record(s) or {} for s in upstream]
     _remove_stale_staging(folder, module)
-    stage, new_layer = _input_stage(folder, upstream, meters_per_unit, up_axis)
-    ctx = StageContext(folder, name, stage, new_layer, output_dirs(module), module)
+    stage, new_layer = _input_stage(folder, upstream)
+    ctx = StageContext(folder, name, stage, new_layer, output_dirs(module), module,
+                       _metrics=stage_metrics(folder) if folder.layer("capture").is_file() else None)
     try:
         if hasattr(module, "applies") and not module.applies(ctx, config):
             return {"stage": name, "status": "not applicable", "seconds": 0.0, "figures": {}}
@@ -338,9 +394,10 @@ def run_stage(folder: ObjectFolder, name: str, config=None, force: bool = False,
         figures = module.run(ctx, config) or {}
         seconds = time.perf_counter() - start
         record = {"stage": name, "digest": digest, "version": getattr(module, "VERSION", 1),
-                  "config": json.dumps(config_to_dict(config), sort_keys=True),
+                  # like the digest, without execution-only fields: the layer does not name the machine
+                  "config": json.dumps(config_to_dict(config, execution=False), sort_keys=True),
                   "figures": _plain_figures(figures)}  # no timings: same input, same bytes
-        _commit(ctx, module, digest, record, meters_per_unit, up_axis)
+        _commit(ctx, module, digest, record)
         log.info("%s: done in %.1f s", name, seconds)
         return {"stage": name, "status": "ran", "seconds": seconds, "figures": figures}
     finally:
@@ -375,10 +432,16 @@ def _plain_figures(figures: dict) -> dict:
 
 
 def run_pipeline(folder: ObjectFolder, configs: dict | None = None, force: bool = False,
-                 stages: list[str] | None = None, metrics: tuple[float, str] | None = None) -> list[dict]:
-    """Run ``stages`` (default: every available stage) in pipeline order."""
+                 stages: list[str] | None = None, on_result=None) -> list[dict]:
+    """Run ``stages`` (default: every available stage) in pipeline order.
+
+    ``on_result``, if given, is called with each stage's result (see :func:`run_stage`) as soon
+    as that stage is done.
+    """
     configs = configs or {}
     results = []
     for name in stages or available_stages():
-        results.append(run_stage(folder, name, configs.get(name), force, metrics if name == "capture" else None))
+        results.append(run_stage(folder, name, configs.get(name), force))
+        if on_result is not None:
+            on_result(results[-1])
     return results

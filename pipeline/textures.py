@@ -27,7 +27,7 @@ from scipy import ndimage
 
 from . import conventions
 from .geometry.atlas import rasterise_texels
-from .imageio import write_image
+from .imageio import DETERMINISTIC_METADATA, pin_tiff_dates, write_image
 
 #: Index-texture value of texels on no surface (the largest uint16).
 EMPTY_INDEX = 65535
@@ -238,8 +238,14 @@ def make_tiled_copy(source, destination, mipmap: bool = True) -> None:
     # Box-filtered mips: the average of a block, which is what the weight textures are built for.
     config.attribute("maketx:filtername", "box")
     config.attribute("maketx:constant_color_detect", 0)
+    # Same pixels, same bytes: no wall-clock date on the top level (libtiff may leave a stale,
+    # unreferenced copy of its directory that pinning could not reach), then the dates maketx
+    # stamps on the further MIP levels whatever the config says are pinned.
+    for name, value in DETERMINISTIC_METADATA.items():
+        config.attribute(name, value)
     if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, str(source), str(destination), config):
         raise RuntimeError(f"{destination}: make_texture failed: {oiio.geterror()}")
+    pin_tiff_dates(destination)
 
 
 # --------------------------------------------------------------------------- preview mapping

@@ -10,7 +10,11 @@ Prim layout of an object ``<name>`` (every stage writes under these paths):
 ``/<name>/Pipeline/<Stage>`` Scope per stage: its key figures and data-file asset paths
 
 The rig and pipeline scopes are separate from geometry and looks, so a published asset can
-leave them out (``svbrdf:published`` layers do).
+leave them out. The asset interface ``<name>.usda`` switches the rig off by default: its root
+prim has the variant set ``rig`` (:data:`RIG_VARIANT_SET`) whose ``off`` variant (the default
+selection) deactivates ``/<name>/Rig`` and whose ``on`` variant keeps it. Pipeline code that
+needs the shots opens the object with the rig on (:func:`select_rig`,
+``ObjectFolder.open_stage``); the stages compose the stage layers directly and always see it.
 
 Data files (numpy arrays) are referenced with ``asset svbrdf:data:<array>`` attributes on the
 stage's pipeline prim, relative to the layer that authors them, and read memory-mapped.
@@ -42,6 +46,11 @@ def rig_path(name: str) -> Sdf.Path:
     return Sdf.Path(f"/{name}/Rig")
 
 
+#: The interface's variant set that switches the capture rig on and off, its variants and default.
+RIG_VARIANT_SET = "rig"
+RIG_OFF, RIG_ON = "off", "on"
+
+
 def material_path(name: str) -> Sdf.Path:
     return Sdf.Path(f"/{name}/Looks/SVBRDF")
 
@@ -56,6 +65,48 @@ def asset_name(stage: Usd.Stage) -> str:
     if not prim:
         prim = next(iter(stage.GetPseudoRoot().GetChildren()))
     return prim.GetName()
+
+
+def author_rig_variants(stage: Usd.Stage, name: str) -> None:
+    """Author the ``rig`` variant set on ``/<name>`` of an asset interface, selecting ``off``.
+
+    ``off`` deactivates ``/<name>/Rig`` (a variant opinion is stronger than the payload that
+    defines the rig), so the published asset carries no cameras and lights into a user's scene;
+    ``on`` adds nothing and the rig composes as the stage layers author it.
+    """
+    variants = stage.GetPrimAtPath(root_path(name)).GetVariantSets().AddVariantSet(RIG_VARIANT_SET)
+    for variant in (RIG_OFF, RIG_ON):
+        variants.AddVariant(variant)
+    variants.SetVariantSelection(RIG_OFF)
+    with variants.GetVariantEditContext():
+        stage.OverridePrim(rig_path(name)).SetActive(False)
+
+
+def select_rig(stage: Usd.Stage, on: bool = True) -> Usd.Stage:
+    """Switch the capture rig of an opened asset interface on (or off) for this stage only.
+
+    The selection is authored in the stage's session layer: the files are not changed. A stage
+    without the ``rig`` variant set (the stage layers composed directly) is left as it is.
+    """
+    root = stage.GetDefaultPrim()
+    if root and root.GetVariantSets().HasVariantSet(RIG_VARIANT_SET):
+        with Usd.EditContext(stage, stage.GetSessionLayer()):
+            root.GetVariantSets().GetVariantSet(RIG_VARIANT_SET).SetVariantSelection(RIG_ON if on else RIG_OFF)
+    return stage
+
+
+def _rig_prim(stage: Usd.Stage) -> Usd.Prim:
+    """``/<name>/Rig``, or a FileNotFoundError saying how to get it."""
+    name = asset_name(stage)
+    rig = stage.GetPrimAtPath(rig_path(name))
+    if rig and not rig.IsActive():
+        raise FileNotFoundError(
+            f"{stage.GetRootLayer().identifier}: the capture rig {rig_path(name)} is switched off "
+            f"(variant set {RIG_VARIANT_SET!r} of /{name} selects {RIG_OFF!r} by default); open it with "
+            f"usdio.select_rig(stage) or ObjectFolder.open_stage(), or select {RIG_VARIANT_SET}={RIG_ON} in usdview")
+    if not rig:
+        raise FileNotFoundError("the stage has no capture rig: run ingest first")
+    return rig
 
 
 # --------------------------------------------------------------------------- matrices
@@ -167,9 +218,7 @@ def read_st(stage: Usd.Stage) -> tuple[np.ndarray, np.ndarray] | None:
 
 def capture_settings(stage: Usd.Stage) -> dict:
     """Radiometric settings of the capture, from the rig scope: ``color_space``, ``saturation``."""
-    rig = stage.GetPrimAtPath(rig_path(asset_name(stage)))
-    if not rig:
-        raise FileNotFoundError("the stage has no capture rig: run ingest first")
+    rig = _rig_prim(stage)
     saturation = rig.GetAttribute("svbrdf:saturation").Get()
     return {"color_space": rig.GetAttribute("svbrdf:colorSpace").Get(),
             "saturation": None if saturation is None or saturation <= 0 else float(saturation)}
@@ -207,9 +256,7 @@ def read_shots(stage: Usd.Stage) -> list[Shot]:
     Images resolve to absolute paths; ``image`` is the working image of the shot (the merged HDR
     when the hdr stage has run), ``brackets`` the original exposures.
     """
-    rig = stage.GetPrimAtPath(rig_path(asset_name(stage)))
-    if not rig:
-        raise FileNotFoundError("the stage has no capture rig: run ingest first")
+    rig = _rig_prim(stage)
     shots = []
     for prim in rig.GetChildren():
         if not prim.IsA(UsdGeom.Camera):

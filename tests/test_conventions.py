@@ -10,6 +10,7 @@ from pipeline.cli import main
 from pipeline.geometry.mesh import load_mesh
 from pipeline.imageio import read_linear
 from pipeline.manifest import load_manifest
+from pipeline.runner import ObjectFolder
 
 
 def test_pixel_centres_are_at_half():
@@ -99,7 +100,7 @@ def _project_with_gf_camera(prim, points):
 def _ingested(capture_json, tmp_path):
     assert main(["-q", "ingest", str(capture_json), "-o", str(tmp_path)]) == 0
     capture = load_manifest(capture_json)
-    stage = Usd.Stage.Open(str(tmp_path / capture.name / f"{capture.name}.usda"))
+    stage = ObjectFolder(tmp_path / capture.name).open_stage()  # the interface with the rig on
     return capture, stage
 
 
@@ -113,11 +114,11 @@ def _front_lit_vertices(mesh, camera, light):
     return (cos_v > 0.3) & (cos_l > 0.3)
 
 
-def test_usd_cameras_project_vertices_onto_lit_pixels_blob(blob_dir, tmp_path):
-    capture, stage = _ingested(blob_dir / "capture.json", tmp_path)
+def test_usd_cameras_project_vertices_onto_lit_pixels(synthetic_capture, tmp_path):
+    capture, stage = _ingested(synthetic_capture, tmp_path)
     mesh = load_mesh(capture.mesh)
-    rig = stage.GetPrimAtPath(usdio.rig_path("blob"))
-    for shot in capture.shots[:8]:
+    rig = stage.GetPrimAtPath(usdio.rig_path(capture.name))
+    for shot in capture.shots:
         prim = rig.GetChild(shot.name)
         pixels = _project_with_gf_camera(prim, mesh.vertices)
         expected, _ = conventions.project(mesh.vertices, shot.camera.K, shot.camera.world_to_camera)

@@ -11,6 +11,7 @@ import json
 
 import pytest
 
+import pipeline
 from pipeline.cli import main
 
 pytestmark = pytest.mark.e2e
@@ -23,10 +24,9 @@ BLOB_BOUND = 0.10
 BALL_BOUND = 0.09
 
 
-def _relight(manifest, heldout, out, *options):
-    assert main(["-q", "run", str(manifest), "-o", str(out / "assets"), *options]) == 0
-    name = json.loads(manifest.read_text())["name"]
-    assert main(["-q", "evaluate", str(out / "assets" / name), str(heldout), "-o", str(out / "eval")]) == 0
+def _relight(manifest, heldout, out, **configs):
+    asset = pipeline.reconstruct(manifest, out / "assets", **configs)
+    assert main(["-q", "evaluate", str(asset), str(heldout), "-o", str(out / "eval")]) == 0
     return json.loads((out / "eval" / "evaluate.json").read_text())
 
 
@@ -38,7 +38,7 @@ def _print(label, result, capsys):
 
 
 def test_blob_relighting(blob_dir, tmp_path, capsys):
-    result = _relight(blob_dir / "capture.json", blob_dir / "heldout.json", tmp_path, "--fit-materials", "3")
+    result = _relight(blob_dir / "capture.json", blob_dir / "heldout.json", tmp_path, fit={"materials": 3})
     _print("blob (|M|=3)", result, capsys)
     assert len(result["shots"]) == 8
     assert result["mean_relight_error"] <= BLOB_BOUND

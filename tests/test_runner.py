@@ -11,6 +11,7 @@ import numpy as np
 from pxr import Usd, UsdValidation
 
 from pipeline.cli import main
+from pipeline.geometry.mesh import load_mesh
 from pipeline.runner import ObjectFolder
 
 
@@ -18,16 +19,21 @@ def _ingest(manifest, out, *extra):
     return main(["-q", "ingest", str(manifest), "-o", str(out), *extra])
 
 
+def _name(manifest) -> str:
+    return json.loads(manifest.read_text())["name"]
+
+
 def test_ingest_writes_asset_structure(small_capture, tmp_path):
     assert _ingest(small_capture, tmp_path) == 0
-    folder = ObjectFolder(tmp_path / "blob")
+    name = _name(small_capture)
+    folder = ObjectFolder(tmp_path / name)
     stage = Usd.Stage.Open(str(folder.interface))
-    assert stage.GetDefaultPrim().GetPath() == "/blob"
+    assert stage.GetDefaultPrim().GetPath() == f"/{name}"
     assert Usd.ModelAPI(stage.GetDefaultPrim()).GetKind() == "component"
     assert stage.GetMetadata("metersPerUnit") == 1.0 and stage.GetMetadata("upAxis") == "Z"
     payload = Usd.Stage.Open(str(folder.path / "payload.usda")).GetRootLayer()
     assert payload.subLayerPaths == ["./mesh.usda", "./capture.usda"]
-    assert stage.GetPrimAtPath("/blob/Geom/Mesh").IsA("Mesh") or stage.GetPrimAtPath("/blob/Geom/Mesh")
+    assert stage.GetPrimAtPath(f"/{name}/Geom/Mesh").IsA("Mesh") or stage.GetPrimAtPath(f"/{name}/Geom/Mesh")
     validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
     errors = UsdValidation.ValidationContext(validators).Validate(stage)
     assert [e.GetMessage() for e in errors] == []
@@ -35,7 +41,7 @@ def test_ingest_writes_asset_structure(small_capture, tmp_path):
 
 def test_rerun_skips_and_force_redoes(small_capture, tmp_path, capsys):
     assert _ingest(small_capture, tmp_path) == 0
-    folder = ObjectFolder(tmp_path / "blob")
+    folder = ObjectFolder(tmp_path / _name(small_capture))
     before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in folder.path.glob("*.usda")}
     capsys.readouterr()
     assert _ingest(small_capture, tmp_path) == 0
@@ -64,7 +70,7 @@ def test_changed_input_reruns(small_capture, tmp_path, capsys):
 
 def test_killed_stage_leaves_previous_state(small_capture, tmp_path):
     assert _ingest(small_capture, tmp_path) == 0
-    folder = ObjectFolder(tmp_path / "blob")
+    folder = ObjectFolder(tmp_path / _name(small_capture))
     before = {p.name: p.read_bytes() for p in folder.path.glob("*.usda")}
     # A real SIGKILL in the middle of the mesh stage, after it has written part of its output.
     script = textwrap.dedent(f"""
@@ -91,12 +97,13 @@ def test_killed_stage_leaves_previous_state(small_capture, tmp_path):
     assert _ingest(small_capture, tmp_path) == 0
     assert not list(folder.path.glob(".staging-*"))
     stage = Usd.Stage.Open(str(folder.interface))
-    assert len(stage.GetPrimAtPath("/blob/Geom/Mesh").GetAttribute("points").Get()) == 40962
+    vertices = load_mesh(small_capture.parent / "mesh.ply").vertices
+    assert len(stage.GetPrimAtPath(f"/{folder.name}/Geom/Mesh").GetAttribute("points").Get()) == len(vertices)
 
 
 def test_data_folder_with_wrong_digest_is_not_trusted(small_capture, tmp_path, capsys):
     assert _ingest(small_capture, tmp_path) == 0
-    folder = ObjectFolder(tmp_path / "blob")
+    folder = ObjectFolder(tmp_path / _name(small_capture))
     marker = folder.path / "data" / "mesh" / ".digest"
     marker.write_text("something else\n")
     capsys.readouterr()
@@ -108,12 +115,39 @@ def test_data_folder_with_wrong_digest_is_not_trusted(small_capture, tmp_path, c
 def test_inspect_summarises(small_capture, tmp_path, capsys):
     assert _ingest(small_capture, tmp_path) == 0
     capsys.readouterr()
-    assert main(["inspect", str(tmp_path / "blob")]) == 0
+    assert main(["inspect", str(tmp_path / _name(small_capture))]) == 0
     out = capsys.readouterr().out
-    assert "shots      3" in out and "point" in out and "81920 triangles" in out
+    triangles = len(load_mesh(small_capture.parent / "mesh.ply").faces)
+    assert "shots      3" in out and "point" in out and f"{triangles} triangles" in out
     assert "capture     done" in out and "lumitexels  -" in out
 
 
 def test_stage_on_missing_object_folder_fails_clearly(tmp_path, capsys):
     assert main(["mesh", str(tmp_path / "nothing")]) == 2
     assert "run `svbrdf ingest` first" in capsys.readouterr().err
+
+
+def test_execution_fields_stay_out_of_the_digest_and_the_record():
+    """Fields that cannot change a result (workers, batch sizes) must not re-run a moved folder."""
+    import dataclasses
+
+    from pipeline.runner import compute_digest, config_to_dict, execution_field, is_execution_field
+    from pipeline.stages import lumitexels
+
+    base = lumitexels.Config()
+    digest = compute_digest(lumitexels, base, [{"digest": "upstream"}], "")
+    for change in ({"workers": base.workers + 3}, {"chunk": 1234}):
+        assert compute_digest(lumitexels, dataclasses.replace(base, **change), [{"digest": "upstream"}], "") == digest
+    assert compute_digest(lumitexels, dataclasses.replace(base, grazing_cos=0.1), [{"digest": "upstream"}], "") != digest
+    marked = {f.name for f in dataclasses.fields(lumitexels.Config) if is_execution_field(f)}
+    assert marked == {"workers", "chunk"}
+
+    @dataclasses.dataclass(frozen=True)
+    class Toy:
+        size: int = 1
+        """Changes the result."""
+        threads: int = execution_field(4)
+        """Does not."""
+
+    assert config_to_dict(Toy()) == {"size": 1, "threads": 4}
+    assert config_to_dict(Toy(), execution=False) == {"size": 1}

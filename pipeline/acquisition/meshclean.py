@@ -157,8 +157,17 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, options: CleanOptions = 
 
     Raises
     ------
-    MeshPrepError when no face survives.
+    MeshPrepError when no face survives, or when a vertex is NaN or infinite or a face indexes a
+        missing vertex (pymeshlab would drop those silently, and the faces around them).
     """
+    from ..geometry.mesh import nonfinite_vertices
+
+    problem = nonfinite_vertices(np.asarray(vertices, dtype=np.float64))
+    faces_array = np.asarray(faces)
+    if problem is None and faces_array.size and (faces_array.min() < 0 or faces_array.max() >= len(vertices)):
+        problem = f"faces index vertices outside 0..{len(vertices) - 1}"
+    if problem:
+        raise MeshPrepError(problem)
     meshset = _meshset(vertices, faces)
     report = {}
     steps = [

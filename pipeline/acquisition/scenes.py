@@ -147,8 +147,7 @@ def ingest(manifest: str | Path, out_root: str | Path):
     capture_data = load_manifest(manifest)
     folder = runner.ObjectFolder(Path(out_root) / capture_data.name)
     folder.path.mkdir(parents=True, exist_ok=True)
-    runner.run_stage(folder, "capture", capture.Config(manifest=Path(manifest)),
-                     metrics=(capture_data.meters_per_unit, "Z"))
+    runner.run_stage(folder, "capture", capture.Config(manifest=Path(manifest)))
     runner.run_stage(folder, "mesh")
     return folder
 

@@ -132,7 +132,8 @@ class _State:
         offsets, u, v, r = self.data
         res = ft.fit_brdf(offsets, u, v, r, self.sel[members_local], self.lobes, init=init,
                           intensity_weight=self.cfg["intensity_weight"],
-                          maxeval=maxeval or self.cfg["refit_evals"])
+                          maxeval=maxeval or self.cfg["refit_evals"],
+                          revive_dead_lobes=self.cfg.get("revive_dead_lobes", False))
         return res.params
 
     def sse(self, params, assign):
@@ -224,7 +225,8 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
                        max_local_iterations: int = 8, split_margin: float = 0.02,
                        max_clusters: int = 32, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT,
                        refit_evals: int = 40, single_evals: int = 200, progress=None,
-                       validation=None, validation_margin: float = 0.02) -> Clustering:
+                       validation=None, validation_margin: float = 0.02,
+                       revive_dead_lobes: bool = False) -> Clustering:
     """Cluster the lumitexels ``sel`` by splitting and reclustering (seed 6.2 - 6.4).
 
     Parameters
@@ -239,6 +241,7 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
     validation : optional (offsets, u, v, r) of held-out samples of the same lumitexels (same
         indexing); automatic |M| then returns the fewest clusters whose held-out error is within
         ``validation_margin`` (relative) of the best state's. Ignored when ``materials`` is given.
+    revive_dead_lobes : bool, see :func:`pipeline.brdf.fitting.fit_brdf`.
 
     Returns
     -------
@@ -246,7 +249,7 @@ def cluster_lumitexels(offsets, u, v, r, sel, materials=None, lobes: int = 1, ta
     """
     sel = np.ascontiguousarray(sel, dtype=np.int64)
     cfg = dict(intensity_weight=intensity_weight, refit_evals=refit_evals, epsilon=epsilon,
-               max_global_iterations=max_global_iterations)
+               max_global_iterations=max_global_iterations, revive_dead_lobes=revive_dead_lobes)
     state = _State((offsets, u, v, r), sel, lobes, cfg)
     single = ft.fit_brdf(offsets, u, v, r, sel, lobes, intensity_weight=intensity_weight,
                          maxeval=single_evals).params

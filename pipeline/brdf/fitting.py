@@ -277,11 +277,30 @@ def _gn_kernel(params, sel, offsets, u, v, r, mat):
 
 
 # --------------------------------------------------------------------------- python wrappers
+def readonly(a: np.ndarray) -> np.ndarray:
+    """A read-only view of ``a`` (no copy): how the kernels take the sample data.
+
+    numba compiles a kernel once per argument type, and an array's writeable flag is part of
+    its type. The fit stage's lumitexel arrays are memory-mapped read-only; arrays derived in
+    memory (:func:`split_by_shot`, held-out folds) are writeable. Without one convention every
+    kernel that sees both was compiled twice: half the fit's compile time on a fresh clone.
+    """
+    view = a.view()
+    view.flags.writeable = False
+    return view
+
+
 def _arrays(u, v, r):
+    """``u, v, r`` as C-contiguous, read-only (:func:`readonly`) arrays of one float dtype."""
     u = np.ascontiguousarray(u)
     if u.dtype not in (np.float32, np.float64):
         u = u.astype(np.float32)
-    return u, np.ascontiguousarray(v, dtype=u.dtype), np.ascontiguousarray(r, dtype=u.dtype)
+    return readonly(u), readonly(np.ascontiguousarray(v, dtype=u.dtype)), readonly(np.ascontiguousarray(r, dtype=u.dtype))
+
+
+def _offsets(offsets) -> np.ndarray:
+    """``offsets`` as a C-contiguous, read-only (:func:`readonly`) int64 array."""
+    return readonly(np.ascontiguousarray(offsets, dtype=np.int64))
 
 
 def split_by_shot(offsets, u, v, r, sample_shot, folds: int, fold: int = 0):
@@ -307,7 +326,7 @@ def split_by_shot(offsets, u, v, r, sample_shot, folds: int, fold: int = 0):
             return None
         counts = np.bincount(lumitexel[mask], minlength=len(offsets) - 1)
         part_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        parts.append((part_offsets, *_arrays(u[mask], v[mask], r[mask])))
+        parts.append((_offsets(part_offsets), *_arrays(u[mask], v[mask], r[mask])))
     return parts[0], parts[1]
 
 
@@ -451,6 +470,12 @@ def make_feasible(params) -> np.ndarray:
     return p
 
 
+#: nlopt's generic failure (SLSQP: "positive directional derivative for linesearch", "more
+#: than 3n iterations in LSQ subproblem"). nlopt 2.11 raises it as ``nlopt.runtime_error``,
+#: which is not a subclass of the builtin RuntimeError.
+_NLOPT_FAILURE = getattr(nlopt, "runtime_error", RuntimeError)
+
+
 def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7, hessian=None):
     """Minimise ``objective(params) -> (value, grad)`` over m BRDFs with nlopt LD_SLSQP.
 
@@ -464,7 +489,11 @@ def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7
         curvature is ~identity there, so SLSQP's BFGS (which starts from identity) takes
         Gauss-Newton-like steps from the first iteration instead of spending dozens of
         evaluations learning the strongly correlated (Cxy, Cz, N) curvature. The box bounds
-        become linear inequality constraints in y.
+        become linear inequality constraints in y, which SLSQP's line search may cross far
+        (beyond log N = 709 on a few samples: N = exp(log N) overflowed). The objective and
+        the energy constraint are therefore functions of the nearest point of the box (their
+        gradients are those of that composition), the objective plus a quadratic of the
+        excess over the box (the Hessian's diagonal as curvature) that leads the search back.
 
     Returns
     -------
@@ -491,33 +520,45 @@ def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7
         except np.linalg.LinAlgError:
             amat = None
     best = {"y": np.zeros(n), "f": val0, "n": 1}
+    # Curvature of the penalty on the excess over the box (scaled units, internal coordinates).
+    outside_curvature = np.ones(n) if amat is None else np.maximum(np.diag(h), np.trace(h) / n)
 
     def to_x(y):
         return x0 + (amat @ y if amat is not None else y)
+
+    def in_box(y):
+        """x, its excess over the box (x - the nearest point of the box), the parameters there."""
+        x = to_x(y)
+        nearest = np.clip(x, lb, ub)
+        return x, x - nearest, _from_internal(nearest.reshape(shape))
 
     def feasible(p):
         g, _ = lf.energy_constraint(p.reshape((-1,) + shape[-2:]), log_n=True)
         return bool(np.all(g <= 1e-7))
 
     def f(y, grad):
-        x = to_x(y)
-        p = _from_internal(x.reshape(shape))
+        _, excess, p = in_box(y)
         val, g = objective(p)
         best["n"] += 1
-        if val < best["f"] and np.all(np.isfinite(g)) and feasible(p) and np.all(x >= lb - 1e-9) \
-                and np.all(x <= ub + 1e-9):
+        outside = bool(excess.any())
+        if val < best["f"] and not outside and np.all(np.isfinite(g)) and feasible(p):
             best["f"], best["y"] = val, y.copy()
+        gi = np.array(g, dtype=np.float64)
+        gi[..., 3::3] *= p[..., 3::3]  # d/d log N = N d/dN
+        gi = gi.ravel() * fscale
+        value = val * fscale
+        if outside:  # f(nearest point of the box) + penalty (see the docstring)
+            value += 0.5 * outside_curvature @ excess ** 2
+            gi = np.where(excess != 0, outside_curvature * excess, gi)
         if grad.size:
-            gi = np.array(g, dtype=np.float64)
-            gi[..., 3::3] *= p[..., 3::3]  # d/d log N = N d/dN
-            gi = gi.ravel() * fscale
             grad[:] = amat.T @ gi if amat is not None else gi
-        return float(val * fscale)
+        return float(value)
 
     def cons(result, y, grad):
-        x = to_x(y)
-        p = _from_internal(x.reshape(shape)).reshape((-1,) + shape[-2:])
-        g, dg = lf.energy_constraint(p, log_n=True)
+        x, excess, p = in_box(y)
+        g, dg = lf.energy_constraint(p.reshape((-1,) + shape[-2:]), log_n=True)
+        if excess.any():
+            dg = np.where((excess != 0)[None, :], 0.0, dg)  # g does not change along a clipped coordinate
         if amat is None:
             result[:] = g
             if grad.size:
@@ -540,8 +581,8 @@ def minimize_brdfs(objective, params0, maxeval=200, ftol_rel=1e-7, xtol_rel=1e-7
     opt.set_maxeval(int(maxeval))
     try:  # without a Hessian y = x - x0, so both paths share to_x
         opt.optimize(np.zeros(n))
-    except (nlopt.RoundoffLimited, ValueError, RuntimeError):
-        pass  # SLSQP gives up at round-off; the best feasible point seen is still valid
+    except (nlopt.RoundoffLimited, ValueError, RuntimeError, _NLOPT_FAILURE):
+        pass  # SLSQP gives up (round-off, a failed line search); the best feasible point seen is still valid
     return _from_internal(to_x(best["y"]).reshape(shape)), float(best["f"]), best["n"]
 
 
@@ -616,7 +657,8 @@ def initial_guesses(offsets, u, v, r, sel, lobes: int = 1, max_rows: int = 200_0
 
 def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
              intensity_weight: float = DEFAULT_INTENSITY_WEIGHT, maxeval: int = 200,
-             start_evals: int = 25, seed: int = 0, precondition: bool = True) -> BrdfFit:
+             start_evals: int = 25, seed: int = 0, precondition: bool = True,
+             revive_dead_lobes: bool = False) -> BrdfFit:
     """Fit one Lafortune BRDF to the samples of the lumitexels ``sel`` (seed 5.2).
 
     Parameters
@@ -626,6 +668,8 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
     lobes : int, K
     init : (3, P) or list of (3, P) starts; None = :func:`initial_guesses`. With several
         starts each is run for ``start_evals`` evaluations, then the best continues.
+    revive_dead_lobes : bool, a start with a lobe dead in one channel and alive in another
+        also tries the live lobe in every channel (:func:`shared_lobe_start`).
     maxeval : int, evaluations of the final run
     precondition : bool, whiten with the Gauss-Newton Hessian at the start (see
         :func:`minimize_brdfs`)
@@ -649,6 +693,8 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
         starts = [np.asarray(s, dtype=np.float64) for s in init]
     else:
         starts = [np.asarray(init, dtype=np.float64)]
+    if revive_dead_lobes:
+        starts += [shared_lobe_start(s) for s in starts if has_dead_channel_lobe(s)]
     evals = 0
     if len(sel) == 0:
         return BrdfFit(params=make_feasible(starts[0]), error=0.0, samples=0, evaluations=0)
@@ -670,6 +716,47 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
         p, val, n = run(start, maxeval)
     count = sample_count(offsets, sel)
     return BrdfFit(params=p[0], error=val / max(count, 1), samples=count, evaluations=evals + n)
+
+
+#: A channel's lobe is dead when its energy is below this fraction of the strongest channel's:
+#: far below any real colour of a highlight (gold's blue lobe is ~0.3 of its red).
+DEAD_LOBE_RATIO = 1e-6
+
+
+def has_dead_channel_lobe(params) -> bool:
+    """Whether some lobe of ``params`` (3, P) is alive in one channel and dead in another
+    (see :func:`shared_lobe_start`)."""
+    p = np.asarray(params, dtype=np.float64)
+    if p.ndim != 2 or lf.lobe_count(p) == 0:
+        return False
+    energy = lf.lobe_energy(p)
+    strongest = energy.max(axis=0)
+    return bool(np.any((strongest > 0) & (energy.min(axis=0) < DEAD_LOBE_RATIO * strongest)))
+
+
+def shared_lobe_start(params) -> np.ndarray:
+    """A start whose every channel carries the lobe of the channel where it is strongest.
+
+    Each channel's lobe has parameters of its own, and a lobe that died in one channel early in
+    a fit (its base below 0, or a huge N: zero value and zero gradient everywhere) never comes
+    back: the channel then explains its highlight with diffuse, a blotch of the wrong colour
+    under every new light (seen on red enamel: a red lobe and cyan diffuse). Restarting from the
+    live lobe copied to all channels lets the fit decide per channel again.
+
+    Parameters
+    ----------
+    params : (3, P) float.
+
+    Returns
+    -------
+    (3, P) float64, feasible.
+    """
+    p = np.array(params, dtype=np.float64)
+    energy = lf.lobe_energy(p)  # (3, K)
+    for lobe in range(lf.lobe_count(p)):
+        strongest = int(np.argmax(energy[:, lobe]))
+        p[:, 1 + 3 * lobe:4 + 3 * lobe] = p[strongest, 1 + 3 * lobe:4 + 3 * lobe]
+    return make_feasible(p)
 
 
 def add_lobe(params, n_factor: float = 0.2, height: float = 0.25) -> np.ndarray:

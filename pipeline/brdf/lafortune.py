@@ -301,3 +301,65 @@ def radiance_jacobian(params, u, v) -> np.ndarray:
     out = np.empty((u.shape[0], 3, p.shape[1]), dtype=np.float64)
     _jacobian_shared(p, u, v, out)
     return out
+
+
+# --------------------------------------------------------------------------- energy
+#: Quadrature points of the lobe integral in :func:`directional_albedo` (midpoint rule in
+#: ``s = (w.v)^(N+1)``, which takes the cos^N shape out of the integrand: exact for N large).
+ALBEDO_QUADRATURE = 256
+
+
+def directional_albedo(params: np.ndarray, cos_incident: np.ndarray) -> np.ndarray:
+    """Directional albedo ``a(u) = int f_r(u, v) v_z dv`` over the upper hemisphere.
+
+    The model is isotropic, so ``a`` depends on the incident polar angle only. Per lobe, with
+    ``w = (Cxy u_x, Cxy u_y, Cz u_z)`` the base is ``w . v``, and in a frame around ``w`` with
+    ``t = w^ . v``::
+
+        int max(0, w.v)^N v_z dv = |w|^N int_0^1 t^N [int_0^2pi max(0, v_z) dphi] dt
+
+    The inner integral is closed-form (``v_z = A + B cos phi``); the outer one is a midpoint
+    rule in ``s = t^(N+1)`` (:data:`ALBEDO_QUADRATURE` points), which is accurate for sharp and
+    broad lobes alike, where a grid over the hemisphere misses the peak of a sharp one.
+
+    Parameters
+    ----------
+    params : (..., 3, P) float BRDFs.
+    cos_incident : (T,) float in (0, 1], cosines of the incident directions.
+
+    Returns
+    -------
+    (..., 3, T) float64 albedo; energy is conserved where it is <= 1.
+    """
+    p = np.asarray(params, dtype=np.float64)
+    cos_i = np.clip(np.asarray(cos_incident, dtype=np.float64), 0.0, 1.0)
+    flat = p.reshape(-1, 3, p.shape[-1])
+    # chunks of BRDFs bound the (chunk, 3, T, S) quadrature temporaries to ~50 MB each
+    chunk = max(1, int(2e6 // max(len(cos_i) * ALBEDO_QUADRATURE * 3, 1)))
+    out = np.empty((len(flat), 3, len(cos_i)))
+    for start in range(0, len(flat), chunk):
+        out[start:start + chunk] = _directional_albedo(flat[start:start + chunk], cos_i)
+    return out.reshape(p.shape[:-1] + (len(cos_i),))
+
+
+def _directional_albedo(p: np.ndarray, cos_i: np.ndarray) -> np.ndarray:
+    """:func:`directional_albedo` of ``p`` (n, 3, P) at ``cos_i`` (T,): (n, 3, T)."""
+    sin_i = np.sqrt(1.0 - cos_i ** 2)
+    albedo = np.pi * p[..., 0:1] * np.ones_like(cos_i)  # (..., 3, T)
+    s = (np.arange(ALBEDO_QUADRATURE) + 0.5) / ALBEDO_QUADRATURE
+    for lobe in range(lobe_count(p)):
+        cxy, cz, n = (p[..., 1 + 3 * lobe:4 + 3 * lobe][..., j:j + 1] for j in range(3))  # (..., 3, 1)
+        wx, wz = cxy * sin_i, cz * cos_i  # (..., 3, T); w_y = 0 with u in the xz-plane
+        length = np.sqrt(wx ** 2 + wz ** 2)
+        nw = np.divide(wz, length, out=np.zeros_like(length), where=length > 0)  # n . w^
+        t = s ** (1.0 / (n[..., None] + 1.0))  # (..., 3, 1, S) broadcast over T
+        a = t * nw[..., None]
+        b = np.sqrt(np.maximum(1.0 - t ** 2, 0.0)) * np.sqrt(np.maximum(1.0 - nw ** 2, 0.0))[..., None]
+        ratio = np.divide(-a, b, out=np.where(a >= 0, -np.inf, np.inf), where=b > 0)
+        phi = np.arccos(np.clip(ratio, -1.0, 1.0))  # the arc where v_z > 0
+        inner = 2.0 * (a * phi + b * np.sin(phi))
+        mean = inner.mean(axis=-1)
+        with np.errstate(divide="ignore"):
+            log_scale = n * np.log(np.maximum(length, 1e-300)) - np.log(n + 1.0)
+        albedo = albedo + np.where(length > 0, np.exp(np.minimum(log_scale, _LOG_CLAMP)) * mean, 0.0)
+    return albedo

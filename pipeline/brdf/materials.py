@@ -26,120 +26,153 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
+from typing import Annotated, Literal
 
 import numpy as np
 
+from ..configs import Fraction, NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Range, check_config
+from ..errors import StageError
 from . import clustering as cl
 from . import fitting as ft
+from . import labels as lb
 from . import lafortune as lf
+from . import plausibility as pl
 from . import projection as pj
 from . import surface_projection as sp
 
 
+class FitError(StageError):
+    """The fit stage cannot run: a bad option (raised when the config is built) or bad data."""
+
+
 @dataclass(frozen=True)
 class MaterialFitConfig:
-    """Configuration of :func:`fit_materials`."""
+    """Configuration of :func:`fit_materials` (the fit stage's options, ``svbrdf fit --help``).
 
-    materials: int | None = None
+    Checked when built (:func:`pipeline.configs.check_config`): a value outside a field's
+    choices or range raises :class:`FitError`. Why the defaults are what they are:
+    docs/stages.md, "Departures from the seed".
+    """
+
+    materials: PositiveInt | None = None
     """|M|, number of materials; clustering stops at 2|M| - 1 clusters. None: automatic
     (see :mod:`clustering`: a split must lower the error by ``split_margin``)."""
-    lobes: int | str = 1
+    lobes: PositiveInt | Literal["auto"] = 1
     """Lafortune lobes per BRDF, or "auto": a cluster gets a second lobe when that lowers its
     error by more than ``lobe_margin`` (relative)."""
-    tau: float = 0.5
+    tau: PositiveFloat = 0.5
     """Eq. 4 split scale, in units of the per-lumitexel parameter spread."""
-    epsilon: float = 0.01
+    epsilon: Fraction = 0.01
     """Global reclustering stops when fewer than this fraction of lumitexels change cluster."""
-    max_global_iterations: int = 10
+    max_global_iterations: NonNegativeInt = 10
     """Upper bound on global reclustering iterations per split."""
-    subset_size: int = 4000
+    subset_size: PositiveInt = 4000
     """Seed 6.1: lumitexels used for clustering."""
-    refit_size: int = 20000
+    refit_size: PositiveInt = 20000
     """Seed 6.1: lumitexels per cluster for the final refit."""
-    basis_size: int = 6
+    basis_size: PositiveInt = 6
     """m: at most this many basis BRDFs per cluster (own, 2 variants, neighbours, similar)."""
-    pfa_iterations: int = 40
+    pfa_iterations: NonNegativeInt = 40
     """Objective evaluations of the PFA refinement per cluster (0 disables PFA)."""
-    pfa_subset: int = 1500
+    pfa_subset: PositiveInt = 1500
     """Lumitexels per cluster used by the PFA refinement."""
     seed: int = 0
     """Seed of every random choice (same input and seed -> same output)."""
-    intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT
+    intensity_weight: NonNegativeFloat = ft.DEFAULT_INTENSITY_WEIGHT
     """s of eq. 1 (intensity vs colour error), see :mod:`fitting`."""
-    split_margin: float = 0.02
+    split_margin: NonNegativeFloat = 0.02
     """Automatic |M|: minimum error decrease of a split, relative to the single-BRDF error."""
-    lobe_margin: float = 0.05
+    lobe_margin: NonNegativeFloat = 0.05
     """lobes="auto": minimum relative error decrease for a second lobe."""
-    max_clusters: int = 32
+    max_clusters: PositiveInt = 32
     """Cap on the number of clusters in automatic mode."""
-    cluster_folds: int = 4
+    cluster_folds: NonNegativeInt = 4
     """Automatic |M| with the samples' shots known: every ``cluster_folds``-th shot is held out
     while clustering, and |M| is the fewest clusters that predict them within
     ``validation_margin`` of the best (see :mod:`clustering`). 0 or 1: training error only."""
-    validation_margin: float = 0.02
+    validation_margin: NonNegativeFloat = 0.02
     """Automatic |M|: held-out error allowed above the best clustering's (relative)."""
-    variant_delta: float = 0.2
+    variant_delta: NonNegativeFloat = 0.2
     """Relative rho_d / N change of the two variant BRDFs in each basis."""
-    projection_radius: int = 2
+    projection_radius: NonNegativeInt = 2
     """Spatial pooling of the projection: each texel's weights also fit the samples of its
     same-cluster neighbours within this many texels (Gaussian weights, sigma = radius / 2).
     0 = the seed's per-lumitexel projection. See :func:`projection.project_pooled`."""
-    projection_ridge: float = 0.01
+    projection_ridge: NonNegativeFloat = 0.01
     """Ridge of the projection (eq. 7) towards the cluster's own BRDF, relative to each
     lumitexel's normal matrix: keeps weights bounded where a few samples cannot pin them
     (0 = plain NNLS, the seed's)."""
-    projection: str = "auto"
+    projection: Literal["auto", "surface", "texture"] = "auto"
     """How eq. 7 is regularised: "auto" (surface when lumitexels have fewer than
-    ``surface_below_samples`` samples on average, else texture), "surface" (:mod:`surface_projection`: clusters of one material
-    share a basis of diffuse channels and lobe widths, lobe weights pooled over the surface
-    with a Gaussian of ``surface_sigma``, lobe peak fixed per cluster with ``fixed_peak``;
-    needs surface positions) or "texture" (the seed's per-cluster bases of :mod:`projection`,
-    pooled in texture space over ``projection_radius``, then PFA)."""
-    surface_below_samples: float = 16.0
-    """projection="auto": sparse sampling (fewer samples per lumitexel than this, on average)
-    takes the surface projection; dense sampling (a light stage: every texel sees most
-    highlights) takes the texture projection and PFA, which then fit each texel better."""
-    surface_sigma: float = 0.02
+    ``surface_below_samples`` samples on average, else texture), "surface"
+    (:mod:`surface_projection`: clusters of one material share a basis of diffuse channels and
+    lobe widths, lobe weights pooled over the surface with a Gaussian of ``surface_sigma``, lobe
+    peak fixed per cluster with ``fixed_peak``; needs surface positions) or "texture" (the
+    seed's per-cluster bases of :mod:`projection`, pooled in texture space over
+    ``projection_radius``, then PFA)."""
+    surface_below_samples: NonNegativeFloat = 16.0
+    """projection="auto": average samples per lumitexel below which the surface projection is
+    taken (sparse sampling); at or above it, the texture projection and PFA (dense sampling,
+    e.g. a light stage)."""
+    surface_sigma: PositiveFloat = 0.02
     """Surface pooling width, as a fraction of the diagonal of the object's bounding box."""
-    surface_levels: tuple[float, ...] = (4.0, 2.0, 1.0, 0.5)
+    surface_levels: tuple[PositiveFloat, ...] = (4.0, 2.0, 1.0, 0.5)
     """Surface projection: pooling widths (times ``surface_sigma``), coarse to fine, after each
     whole cluster; each level's solve is pulled to the one before it, so a texel far from every
-    observed highlight takes its cluster's pooled lobe (blob relighting 0.125 with the single
-    level 1, 0.111 with 2, 1 and 0.094 with 4, 2, 1, 0.5, measured when the first pool was the
-    whole material)."""
-    lobe_widths: int = 5
+    observed highlight takes its cluster's pooled lobe."""
+    lobe_widths: PositiveInt = 5
     """Surface projection: lobe bases per material, at exponents spread evenly in log over the
-    material's range (3: 0.144 on the blob, whose gold spans N = 72 to 100; 5: 0.094; 7: 0.110)."""
-    surface_ridge: float = 1.0
+    material's range."""
+    surface_ridge: NonNegativeFloat = 1.0
     """Surface projection: ridge of each texel's own solve towards its neighbourhood's weights
     (relative to its normal matrix; larger = smoother lobes)."""
-    surface_coarse_ridge: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
+    surface_coarse_ridge: tuple[NonNegativeFloat, ...] = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
     """Surface projection: ridge of the pooled (voxel) solves towards the level before, relative
     to the pooled normal matrix (small: a material's highlights lead; large: its clusters' own
     lobes do). Several values: each material takes the one that best predicts held-out shots
-    (``validation_folds``); one value: used as is. On the blob the red plastic takes 0.001, the
-    gold 1 and the blue 0.03 (relighting 0.083; one ridge for all: 0.091 at 0.003, 0.094 at 0.01,
-    0.125 at 0.1)."""
-    validation_folds: int = 3
+    (``validation_folds``); one value: used as is."""
+    validation_folds: NonNegativeInt = 3
     """Surface projection: shots are split into this many folds (shot id modulo it) to choose
     ``surface_coarse_ridge`` per material: each fold is left out in turn and predicted."""
     fixed_peak: bool = True
     """Surface projection: every texel keeps its cluster's lobe peak (c^N); its samples choose
     the lobe width. Off for materials whose specular strength varies within a cluster."""
-    lobe_width_delta: float = 0.25
+    lobe_width_delta: Annotated[float, Range(ge=0, lt=1)] = 0.25
     """Surface projection: the lobe bases span the group's exponents times 1 -/+ this."""
-    projection_coarse_radius: int = 0
+    projection_coarse_radius: NonNegativeInt = 0
     """Two-scale projection (:func:`projection.project_multiscale`): weights first from the
     same-cluster lumitexels of a wide texture-space window (two box filters of this half-width),
     then each texel's (pooled over ``projection_radius``) with a ridge of
     ``projection_coarse_ridge`` towards them. Highlights are seen by few texels; the wide
     window carries their lobe weights to the texels around. 0 = single scale."""
-    projection_coarse_ridge: float = 0.3
+    projection_coarse_ridge: NonNegativeFloat = 0.3
     """Ridge of the fine step towards the coarse weights (relative, as ``projection_ridge``)."""
-    refit_evals: int = 40
+    refit_evals: NonNegativeInt = 40
     """Objective evaluations of warm-started refits during clustering."""
-    final_evals: int = 150
+    final_evals: NonNegativeInt = 150
     """Objective evaluations of the final per-cluster refit."""
+    revive_dead_lobes: bool = False
+    """Every warm-started fit whose start has a lobe alive in one colour channel and dead in
+    another (zero value and gradient: it never comes back) also tries the live lobe in every
+    channel (:func:`fitting.shared_lobe_start`). It fits better everywhere, but off by default
+    until the segmentation holds: on the shared gourd captures the better lobes, given to the
+    twin materials the clusters merge, relight worse (docs/stages.md)."""
+    coherent_labels: bool = False
+    """Relabel lumitexels by a graph cut over the surface alternated with per-label refits
+    (:mod:`labels`): a texel that never saw its highlight takes the material of neighbours that
+    did. Candidates are the clustering's BRDFs and their lobe-free twins. Needs positions."""
+    label_smoothness: PositiveFloat = 1.0
+    """Potts weight of the coherent labels, in units of the median lumitexel residual."""
+    label_rounds: PositiveInt = 4
+    """Most graph-cut / refit alternations of the coherent labels."""
+    conserve_energy: bool = False
+    """Scale basis BRDFs and texel weights so that no directional albedo exceeds 1
+    (:mod:`plausibility`). Off by default: the shared synthetic captures' own Lafortune truth
+    exceeds 1 (gourd silver up to 1.28, blob gold up to 1.09), and the bound then costs their
+    highlights (docs/stages.md)."""
+
+    def __post_init__(self):
+        check_config(self, FitError, "fit")
 
 
 @dataclass
@@ -178,6 +211,8 @@ class MaterialFit:
     """Surface projection: the material group of each cluster (clusters of one material)."""
     held_out_clusters: int | None = None
     """Automatic |M|: the most clusters that predicted the held-out shots (the cap), or None."""
+    energy_scaled_texels: float = 0.0
+    """Fraction of lumitexels whose weights :func:`plausibility.conserve_energy` scaled down."""
     pooling_ridge: list = field(default_factory=list)
     """Surface projection: the pooling ridge each cluster's group took (leave-shots-out choice
     among ``MaterialFitConfig.surface_coarse_ridge``)."""
@@ -259,6 +294,16 @@ def _pad_lobes(params, k):
     return np.concatenate([p, np.broadcast_to(zero, p.shape[:-1] + zero.shape)], axis=-1)
 
 
+def _without_lobes(params):
+    """The BRDFs with every lobe switched off (Cxy = Cz = 0): the matte twin of each material,
+    a candidate the clustering rarely offers when the twins share a colour."""
+    p = np.array(params, dtype=np.float64)
+    p[..., 1::3] = 0.0
+    p[..., 2::3] = 0.0
+    p[..., 3::3] = 1.0
+    return p
+
+
 def _rms(basis, weights, cluster, offsets, u, v, r, n_samples):
     sse = ft.assigned_sse(basis, weights, cluster, offsets, u, v, r, None, 1.0)
     return ft.rms_of(sse.sum(), n_samples), sse
@@ -289,7 +334,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     """
     cfg = config
     report = progress or (lambda step, frac: None)
-    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    offsets = ft._offsets(offsets)
     u, v, r = ft._arrays(u, v, ft.with_censored(r, censored))
     n_lum = len(offsets) - 1
     counts = np.diff(offsets)
@@ -331,12 +376,14 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
             refined.append(params[k])
             continue
         fit1 = ft.fit_brdf(offsets, u, v, r, members, k_cluster, init=params[k],
-                           intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals)
+                           intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals,
+                           revive_dead_lobes=cfg.revive_dead_lobes)
         best = fit1.params
         if auto_lobes:
             starts = [ft.add_lobe(fit1.params, nf) for nf in (0.2, 5.0)]
             fit2 = ft.fit_brdf(offsets, u, v, r, members, 2, init=starts,
-                               intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals)
+                               intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals,
+                               revive_dead_lobes=cfg.revive_dead_lobes)
             if fit2.error < (1.0 - cfg.lobe_margin) * fit1.error:
                 best = fit2.params
         refined.append(best)
@@ -344,6 +391,16 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     params = np.stack([_pad_lobes(p, lobes) for p in refined])
     cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
     timings["refit"] = time.perf_counter() - t
+
+    if cfg.coherent_labels and position is not None and params.shape[0] > 0:
+        t = time.perf_counter()
+        report("labels", 0.0)
+        candidates = np.concatenate([params, _without_lobes(params)]) if lobes else params
+        params, cluster, _ = lb.coherent_labels(
+            candidates, offsets, u, v, r, position, cfg.label_smoothness, cfg.label_rounds,
+            refit_size=cfg.refit_size, refit_evals=cfg.refit_evals, intensity_weight=cfg.intensity_weight,
+            seed=cfg.seed, progress=lambda f: report("labels", f), revive_dead_lobes=cfg.revive_dead_lobes)
+        timings["labels"] = time.perf_counter() - t
 
     mode = cfg.projection
     if mode == "auto":
@@ -372,9 +429,15 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     ones = np.ones((n_lum, 1), np.float32)
     rms_single, _ = _rms(single[None, None], ones, np.zeros(n_lum, np.int32), offsets, u, v, r, n_samples)
     timings["rms"] = time.perf_counter() - t
-    timings["total"] = sum(timings.values())
     if fill is not None and len(fill[0]):  # unmeasured texels: the nearest measured one's BRDF
         weights[fill[0]] = weights[fill[1]]
+    energy = {}
+    if cfg.conserve_energy:
+        t = time.perf_counter()
+        basis, weights, energy = pl.conserve_energy(basis, nbasis, weights, cluster)
+        params = pl.scale_brdfs(params, 1.0 / np.maximum(pl.max_albedo(params), 1.0))
+        timings["energy"] = time.perf_counter() - t
+    timings["total"] = sum(timings.values())
     report("done", 1.0)
     return MaterialFit(
         cluster=cluster, basis_params=basis.astype(np.float32), weights=weights,
@@ -385,7 +448,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         timings=timings, single_params=single.astype(np.float32),
         projection="surface" if surface else "texture",
         material_group=pooling.get("group", []) if surface else [],
-        pooling_ridge=pooling.get("ridge", []) if surface else [], held_out_clusters=held_out_clusters)
+        pooling_ridge=pooling.get("ridge", []) if surface else [], held_out_clusters=held_out_clusters,
+        energy_scaled_texels=float(energy.get("scaled_texels", 0.0)))
 
 
 def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, sample_shot):
@@ -406,7 +470,8 @@ def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, sampl
             *data, sel, cfg.materials, lobes, cfg.tau, cfg.epsilon, cfg.max_global_iterations,
             split_margin=cfg.split_margin, max_clusters=max_clusters, intensity_weight=cfg.intensity_weight,
             refit_evals=cfg.refit_evals, progress=lambda f: report("cluster", weight * f),
-            validation=validation, validation_margin=cfg.validation_margin)
+            validation=validation, validation_margin=cfg.validation_margin,
+            revive_dead_lobes=cfg.revive_dead_lobes)
 
     cap = None
     if cfg.materials is None and sample_shot is not None and cfg.cluster_folds > 1:

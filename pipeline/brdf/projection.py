@@ -749,7 +749,9 @@ def prior_solve(ata, atb, cluster, nbasis, prior, ridge, held_from=None, held_su
     held = np.zeros(len(atb)) if held_sum is None else np.ascontiguousarray(held_sum, dtype=np.float64)
     _prior_solve_kernel(ata, atb, np.ascontiguousarray(cluster, np.int32), nbasis,
                         np.ascontiguousarray(prior, dtype=np.float64),
-                        np.ascontiguousarray(np.broadcast_to(np.asarray(ridge, np.float64), (bmax,))),
+                        # a copy: broadcast_to of an (bmax,) array is a read-only view, and the
+                        # writeable flag is part of the kernel's type (one compilation, not two)
+                        np.array(np.broadcast_to(np.asarray(ridge, np.float64), (bmax,))),
                         first, held, 0.0 if held_from is None else float(penalty), out)
     return out
 

@@ -408,7 +408,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     basis = np.ascontiguousarray(basis, dtype=np.float64)
     nbasis = np.ascontiguousarray(nbasis, np.int64)
     cluster = np.ascontiguousarray(cluster, np.int32)
-    offsets = np.ascontiguousarray(offsets, np.int64)
+    offsets = ft._offsets(offsets)
     prior_l = np.ascontiguousarray(np.asarray(prior, np.float64)[cluster])  # (L, B)
     group_l = np.asarray(group, np.int64)[cluster]
     n_groups = int(np.max(group)) + 1
@@ -464,8 +464,8 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
         held = (sample_shot % folds) == fold
         if not held.any() or held.all():
             continue
-        held_offsets = _split_samples(offsets, held)
-        held_u, held_v, held_r = (np.ascontiguousarray(x[held]) for x in (u, v, r))
+        held_offsets = ft._offsets(_split_samples(offsets, held))
+        held_u, held_v, held_r = ft._arrays(u[held], v[held], r[held])
         ata_t, atb_t = pj.normal_equations(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r,
                                            intensity_weight, reference)
         np.subtract(ata, ata_t, out=ata_t)  # training = all - held out

@@ -18,15 +18,19 @@ The schema contract and the preview mapping are documented in ``docs/asset.md``.
 """
 from __future__ import annotations
 
+import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdUtils, Vt
 
 from .. import textures, usdio
 from ..brdf import lafortune
-from ..runner import StageError, stage_metrics
+from ..configs import NonNegativeInt, check_config
+from ..runner import StageError
 
 NAME = "asset"
 VERSION = 1
@@ -38,13 +42,17 @@ FIT_STATISTICS = {"rms_single": "rmsSingle", "rms_clusters": "rmsClusters",
                   "rms_projected": "rmsProjected", "rms_pfa": "rmsPfa"}
 
 
+class AssetError(StageError):
+    """The asset stage cannot run: a bad option (raised when the config is built) or bad data."""
+
+
 @dataclass(frozen=True)
 class Config:
-    gutter: int = 4
+    gutter: NonNegativeInt = 4
     """Gutter width in texels around the UV charts (filled from the nearest chart texel of the
     same texture). 4 keeps bilinear lookups and the first two mip levels free of seam bleeding."""
 
-    index_format: str = "png"
+    index_format: Literal["png", "tif"] = "png"
     """File type of the index texture: "png" or "tif" (both one-channel uint16, lossless)."""
 
     fill_unmeasured: bool = True
@@ -58,6 +66,9 @@ class Config:
     usdz: bool = False
     """Also write ``maps/<name>.usdz``: the published look (mesh, material, textures; no rig or
     pipeline data) as one package (``UsdUtils.CreateNewUsdzPackage``)."""
+
+    def __post_init__(self):
+        check_config(self, AssetError, NAME)
 
 
 # --------------------------------------------------------------------------- inputs
@@ -313,6 +324,41 @@ def author_material(stage: Usd.Stage, name: str, inputs: AssetInputs, index: str
 
 
 # --------------------------------------------------------------------------- usdz
+#: MS-DOS time and date of 1980-01-01 00:00, the earliest a zip entry can hold.
+_ZIP_EPOCH = (0, (1 << 5) | 1)
+
+
+def pin_zip_dates(path: Path) -> Path:
+    """Set every entry's modification time in a zip (usdz) file to :data:`_ZIP_EPOCH`, in place.
+
+    USD's zip writer stamps each entry with its source file's mtime, so the same textures give a
+    different package on every run. Only the two time fields of each local and central header
+    change: data, offsets and the 64-byte alignment usdz requires are untouched.
+
+    Raises
+    ------
+    StageError naming the file when it has no zip end-of-central-directory record.
+    """
+    data = bytearray(Path(path).read_bytes())
+    end = data.rfind(b"PK\x05\x06")
+    if end < 0:
+        raise StageError(f"asset: {path} is not a zip file")
+    count, _, start = struct.unpack_from("<HII", data, end + 10)
+    entry = start
+    for _ in range(count):
+        if data[entry:entry + 4] != b"PK\x01\x02":
+            raise StageError(f"asset: {path}: broken zip central directory")
+        struct.pack_into("<HH", data, entry + 12, *_ZIP_EPOCH)
+        names, extra, comment = struct.unpack_from("<HHH", data, entry + 28)
+        (local,) = struct.unpack_from("<I", data, entry + 42)
+        struct.pack_into("<HH", data, local + 10, *_ZIP_EPOCH)
+        entry += 46 + names + extra + comment
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_bytes(data)
+    os.replace(temporary, path)
+    return path
+
+
 def write_usdz(stage: Usd.Stage, name: str, maps_dir: Path, metrics: tuple[float, str],
                relative_maps: str = "./maps/") -> Path:
     """Package the published look (mesh + material + textures) as ``maps_dir/<name>.usdz``.
@@ -359,16 +405,12 @@ def write_usdz(stage: Usd.Stage, name: str, maps_dir: Path, metrics: tuple[float
             raise StageError(f"asset: could not write {package}")
     finally:
         root.unlink(missing_ok=True)
-    return package
+    return pin_zip_dates(package)
 
 
 # --------------------------------------------------------------------------- run
 def run(ctx, config: Config) -> dict:
     """Write the maps and author the Material; returns the key figures (texel counts, sizes)."""
-    if config.index_format not in ("png", "tif"):
-        raise StageError(f"asset: index_format must be 'png' or 'tif', got {config.index_format!r}")
-    if config.gutter < 0:
-        raise StageError(f"asset: gutter must be >= 0, got {config.gutter}")
     inputs = read_inputs(ctx.stage, ctx.name)
     folder = ctx.output_dir("maps")
     maps = write_maps(folder, inputs, config)
@@ -382,7 +424,7 @@ def run(ctx, config: Config) -> dict:
                "filled_texels": maps.filled_texels,
                "maps": 1 + len(maps.weights) + len(maps.preview) + len(maps.extra)}
     if config.usdz:
-        write_usdz(ctx.stage, ctx.name, folder, stage_metrics(ctx.folder))
+        write_usdz(ctx.stage, ctx.name, folder, ctx.metrics)
         figures["usdz"] = True
     usdio.set_figures(ctx.pipeline_prim(), figures)
     return figures

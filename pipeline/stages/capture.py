@@ -12,16 +12,22 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pxr import Gf, Sdf, UsdGeom, UsdLux, Vt
 
 from .. import conventions, usdio
 from ..manifest import Capture, load_manifest
-from ..runner import file_digest
+from ..configs import check_config
+from ..runner import StageError, StageMetrics, file_digest
 
 NAME = "capture"
 VERSION = 1
+
+
+class CaptureError(StageError):
+    """The capture stage cannot run: a bad option (raised when the config is built)."""
 
 
 @dataclass(frozen=True)
@@ -33,12 +39,19 @@ class Config:
     """Accept image and mesh paths that leave the manifest's folder (refused by default, so an
     object folder never silently depends on files elsewhere)."""
 
-    up_axis: str = "Z"
+    up_axis: Literal["Y", "Z"] = "Z"
     """The stage's ``upAxis`` metadata ("Y" or "Z"). Only metadata: nothing is rotated."""
 
+    def __post_init__(self):
+        check_config(self, CaptureError, NAME)
 
-def manifest_of(ctx, config: Config) -> Capture:
-    """The validated manifest of this object (from the config, or as recorded by a previous run)."""
+
+def manifest_of(ctx, config: Config, check_images: bool = True) -> Capture:
+    """The validated manifest of this object (from the config, or as recorded by a previous run).
+
+    ``check_images`` decodes every image (:func:`pipeline.manifest.load_manifest`): what ``run``
+    does, so that ingest refuses a truncated or corrupt photograph naming its shot and key.
+    """
     path = config.manifest
     if path is None:
         record = ctx.folder.layer_record(NAME) or {}
@@ -46,12 +59,13 @@ def manifest_of(ctx, config: Config) -> Capture:
         if not recorded:
             raise FileNotFoundError(f"{ctx.folder.path}: no manifest given and none recorded; pass CAPTURE.json")
         path = Path(recorded)
-    return load_manifest(path, allow_outside_paths=config.allow_outside_paths)
+    return load_manifest(path, allow_outside_paths=config.allow_outside_paths, check_images=check_images)
 
 
 def fingerprint(ctx, config: Config) -> str:
     """Digest of the manifest and every file it names (content, not dates)."""
-    capture = manifest_of(ctx, config)
+    # Paths only: a stage that is up to date need not decode its images again; run() does.
+    capture = manifest_of(ctx, config, check_images=False)
     files = [capture.path, capture.mesh] + [image for shot in capture.shots for image in shot.images]
     return json.dumps([file_digest(path) for path in files])
 
@@ -110,6 +124,8 @@ def author_light(stage, path: Sdf.Path, light) -> None:
 
 def run(ctx, config: Config) -> dict:
     capture = manifest_of(ctx, config)
+    # The capture stage defines the object's units and up axis; every later stage reads them back.
+    ctx.metrics = StageMetrics(capture.meters_per_unit, config.up_axis)
     stage = ctx.stage
     if ctx.folder.name != capture.name:
         raise ValueError(f"object folder {ctx.folder.path} does not match manifest name {capture.name!r}")

@@ -8,8 +8,11 @@ core: no USD there) and writes
   :mod:`pipeline.brdf.lafortune` (P = 1 + 3K per channel: rho_d, then cxy, cz, n per lobe);
 - the key figures (the seed's Table 1 columns) on ``/<name>/Pipeline/Fit``;
 - ``OUT/<name>/report.json`` with ``lumitexels``, ``samples_per_lumitexel``, ``clusters``,
-  ``basis``, ``rms_single``, ``rms_clusters``, ``rms_projected``, ``rms_pfa``, ``timings``
-  and the fitted parameters.
+  ``basis``, ``rms_single``, ``rms_clusters``, ``rms_projected``, ``rms_pfa``,
+  ``shots_without_samples`` (the lumitexels stage's shots that gave no sample: ``[{"shot": 3,
+  "image": "images/003.exr"}]``) and the fitted parameters (the same bytes for the same input);
+- ``OUT/<name>/timings.json``, seconds per step (select, cluster, ...), the one output that
+  differs from run to run.
 """
 from __future__ import annotations
 
@@ -21,10 +24,14 @@ from pxr import Sdf
 from .. import usdio
 from ..brdf.materials import MaterialFitConfig, fit_materials
 from ..progress import log, progress
+from .lumitexels import shots_without_samples
 
 NAME = "fit"
 VERSION = 1
-OUTPUT_FILES = ("report.json",)
+#: Seconds per step of the fit (``MaterialFit.timings``): the one file of an object folder whose
+#: bytes change from run to run.
+TIMINGS_FILE = "timings.json"
+OUTPUT_FILES = ("report.json", TIMINGS_FILE)
 
 #: The stage's options are the numeric core's, one to one (``svbrdf fit OBJ --materials 3``).
 Config = MaterialFitConfig
@@ -89,8 +96,12 @@ def run(ctx, config: MaterialFitConfig) -> dict:
         "projection": fit.projection,
     }
     usdio.set_figures(prim, figures)
-    report = {**fit.to_dict(), **figures, "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}
+    # Wall-clock seconds go to their own file, so that report.json is the same bytes for the same input.
+    summary = {k: v for k, v in fit.to_dict().items() if k != "timings"}
+    report = {**summary, **figures, "shots_without_samples": shots_without_samples(ctx.stage, ctx.name)}
     ctx.output_file("report.json").write_text(json.dumps(report, indent=1, sort_keys=True))
+    timings = {k: round(float(v), 3) for k, v in fit.timings.items()}
+    ctx.output_file(TIMINGS_FILE).write_text(json.dumps(timings, indent=1))
     log.info("fit: %d clusters, 1-RMS %.4g  C-RMS %.4g  P-RMS %.4g  F-RMS %.4g", figures["clusters"],
              fit.rms_single, fit.rms_clusters, fit.rms_projected, fit.rms_pfa)
     if fit.held_out_clusters is not None:

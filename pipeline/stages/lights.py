@@ -35,7 +35,7 @@ from .. import imageio, usdio
 from ..acquisition import lights as calib
 from ..acquisition.hdr import Response
 from ..manifest import Light, Checker, parse_camera, parse_light
-from ..runner import StageError, file_digest, stage_metrics
+from ..runner import StageError, file_digest
 
 NAME = "lights"
 VERSION = 1
@@ -265,7 +265,7 @@ def run(ctx, config: Config) -> dict:
     data, manifest = _manifest_data(ctx)
     shots = {shot.index: shot for shot in usdio.read_shots(ctx.stage)}
     parsed = parse_calibration(data, manifest, shots)
-    metres = stage_metrics(ctx.folder)[0]  # the composed stage's root layer carries no metrics
+    metres = ctx.metrics.meters_per_unit  # the composed stage's root layer carries no metrics
     response = _response(ctx)
     fits = _calibrate_positions(parsed, shots, data, response, config, metres)
     positions = {index: fit.position for index, (fit, _) in fits.items()}

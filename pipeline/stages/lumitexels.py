@@ -36,6 +36,7 @@ import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 from numba import njit, prange
@@ -47,10 +48,13 @@ from ..geometry.mesh import face_normals, interpolate, load_mesh
 from ..geometry.raycast import RayCaster
 from ..geometry.sampling import depth_buffer, footprint_on_surface
 from ..imageio import read_linear
+from ..configs import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Range, check_config
+from ..errors import StageError
 from ..progress import progress
+from ..runner import execution_field
 
 NAME = "lumitexels"
-VERSION = 1
+VERSION = 2  # 2: samples per shot recorded (svbrdf:shotIndices, svbrdf:shotSamples)
 
 log = logging.getLogger("svbrdf")
 
@@ -67,19 +71,23 @@ PARALLEL_MIN_WORK = 20_000_000
 BLOCK = 65536
 
 
+class LumitexelsError(StageError):
+    """The lumitexels stage cannot run: a bad option (raised when the config is built) or bad data."""
+
+
 @dataclass(frozen=True)
 class Config:
-    density: float = 1.0
+    density: PositiveFloat = 1.0
     """Texels per best-view pixel (area ratio): the atlas is scaled so that the seen triangles'
     area in texels is this times the sum of their largest projected areas in pixels."""
 
-    max_texture_size: int = 4096
+    max_texture_size: PositiveInt = 4096
     """Cap on the texture's width and height (texels); a denser atlas is packed at this size."""
 
-    gutter: int = 4
+    gutter: NonNegativeInt = 4
     """Padding in texels between xatlas charts, so the asset stage can dilate the textures."""
 
-    chart_max_boundary: float = 0.5
+    chart_max_boundary: NonNegativeFloat = 0.5
     """xatlas chart boundary length limit, as a fraction of the mesh's bounding-box diagonal (0:
     unlimited). Smaller charts are much faster to parametrise at the cost of more seams."""
 
@@ -87,11 +95,11 @@ class Config:
     """Keep UVs the mesh already has (an upstream ``primvars:st`` or the mesh file's) when they
     are finite, inside [0, 1] and do not overlap; otherwise build an xatlas atlas."""
 
-    grazing_cos: float = 0.05
+    grazing_cos: Annotated[float, Range(ge=0, lt=1)] = 0.05
     """Grazing cut-off: a sample needs ``u_z`` and ``v_z`` (cosines to the shading normal) above
     this. Near-grazing pixels mix surface and background and their foreshortening is extreme."""
 
-    edge_tolerance: float = 0.01
+    edge_tolerance: NonNegativeFloat = 0.01
     """Silhouette / occlusion-edge cut: the 2x2 bilinear footprint must show the sample's own
     surface (a per-shot depth buffer within this relative depth difference); else background or
     an occluder is mixed into the colour. 0 disables the test."""
@@ -102,7 +110,7 @@ class Config:
     ray count; an occluder closer than ``edge_tolerance`` in depth would go unseen. Needs
     ``edge_tolerance > 0``."""
 
-    footprint: int = 2
+    footprint: Literal[2, 3] = 2
     """Saturation neighbourhood of a lookup: 2 (the bilinear 2x2) or 3 (3x3 around the pixel)."""
 
     keep_saturated: bool = True
@@ -111,19 +119,22 @@ class Config:
     value, equal to the clip level where all four pixels are clipped). The fit then penalises
     only under-prediction of them (:mod:`pipeline.brdf.fitting`). False: reject them."""
 
-    min_samples: int = 6
+    min_samples: NonNegativeInt = 6
     """Lumitexels with fewer samples are counted in the figures (they stay in the table)."""
 
-    chunk: int = 262_144
-    """Lumitexels per batch of ray queries (bounds memory). Embree is as fast on the ~100 k rays
-    this gives as on millions, and the batch's numpy temporaries (~20 arrays) stay nearer the
-    cache: ~10% faster per shot than 1 M. Any value gives the same table."""
+    chunk: int = execution_field(262_144)
+    """Lumitexels per batch of ray queries (bounds memory; docs/stages.md says why this size).
+    Any value gives the same table, so it is not part of the stage's digest."""
 
-    workers: int = min(os.cpu_count() or 1, 8)
+    workers: int = execution_field(min(os.cpu_count() or 1, 8))
     """Processes sampling shots in parallel (one Embree scene each: embreex casts on one core
     and holds the GIL, so threads do not help). 1 samples in-process; so does any job smaller
     than :data:`PARALLEL_MIN_WORK` lumitexel-shot tests, where starting processes costs more than
-    it saves. The table is identical for any worker count."""
+    it saves. The table is identical for any worker count, so it is not part of the stage's
+    digest (a folder moved to a machine with another core count stays up to date)."""
+
+    def __post_init__(self):
+        check_config(self, LumitexelsError, NAME)
 
 
 # --------------------------------------------------------------------------- image lookups
@@ -743,10 +754,39 @@ def sample_all_shots(job: ShotJob, shots: list, workers: int = 1) -> list[tuple[
 
 
 # --------------------------------------------------------------------------- the stage
+def shots_without_samples(stage, name: str) -> list[dict]:
+    """The shots that gave no lumitexel a sample, as the stage recorded them.
+
+    A shot with no sample is one whose camera sees none of the object, or whose light reaches
+    none of what it sees (a pose or light error, or the wrong object): the stage warns about
+    each, the fit stage lists them in ``report.json``.
+
+    Returns
+    -------
+    list of ``{"shot": index, "image": file}``, the image relative to the manifest's folder
+    when inside it (the working image: the merged HDR of a bracketed shot); empty for a layer
+    written before the counts were recorded.
+    """
+    prim = stage.GetPrimAtPath(usdio.pipeline_path(name, NAME))
+    indices, counts = (prim.GetAttribute(key) if prim else None for key in ("svbrdf:shotIndices", "svbrdf:shotSamples"))
+    if not indices or not counts:
+        return []
+    empty = {int(i) for i, n in zip(indices.Get(), counts.Get()) if n == 0}
+    if not empty:
+        return []
+    manifest = stage.GetPrimAtPath(usdio.pipeline_path(name, "capture")).GetAttribute("svbrdf:manifest").Get()
+    folder = Path(manifest.path).parent if manifest else None
+
+    def label(shot) -> str:
+        image = Path(shot.image if shot.image is not None else shot.brackets[0].image)
+        inside = folder is not None and image.is_relative_to(folder)
+        return (image.relative_to(folder) if inside else image).as_posix()
+
+    return [{"shot": shot.index, "image": label(shot)} for shot in usdio.read_shots(stage) if shot.index in empty]
+
+
 def run(ctx, config: Config) -> dict:
-    if config.footprint not in (2, 3):
-        raise ValueError(f"footprint must be 2 or 3, got {config.footprint}")
-    stage = ctx.stage
+    stage = ctx.stage  # the config's own values were checked when it was built (Config.__post_init__)
     mesh = usdio.read_mesh(stage)
     shots = usdio.read_shots(stage)
     settings = usdio.capture_settings(stage)
@@ -780,6 +820,7 @@ def run(ctx, config: Config) -> dict:
             rejected[reason] += n
         shot_files.append(shot_paths)
     del job, surface, position, normal  # ~0.7 GB at 8 M lumitexels, not needed by the merge
+    per_shot = [int(np.load(paths["lumitexel"], mmap_mode="r").shape[0]) for paths in shot_files]
     sample_paths, counts = assemble_samples(folder, spill, len(texels.face), shot_files, [s.index for s in shots])
     files.update(sample_paths)
     rejected["censored_saturated"] = int(np.load(sample_paths["censored"], mmap_mode="r").sum(dtype=np.int64))
@@ -788,8 +829,14 @@ def run(ctx, config: Config) -> dict:
     usdio.set_data_paths(prim, {name: ctx.asset_path(path) for name, path in files.items()})
     prim.CreateAttribute("svbrdf:textureWidth", Sdf.ValueTypeNames.Int).Set(int(atlas.width))
     prim.CreateAttribute("svbrdf:textureHeight", Sdf.ValueTypeNames.Int).Set(int(atlas.height))
+    prim.CreateAttribute("svbrdf:shotIndices", Sdf.ValueTypeNames.IntArray).Set(Vt.IntArray([s.index for s in shots]))
+    prim.CreateAttribute("svbrdf:shotSamples", Sdf.ValueTypeNames.Int64Array).Set(Vt.Int64Array(per_shot))
+    empty = shots_without_samples(stage, ctx.name)
+    for item in empty:
+        log.warning("lumitexels: shot %d (%s) gives no sample: its camera sees none of the object, "
+                    "or its light reaches none of what the camera sees", item["shot"], item["image"])
     figures = figures_of(counts, rejected, config.min_samples)
-    figures.update({"shots": len(shots), "texture_width": int(atlas.width), "texture_height": int(atlas.height),
+    figures.update({"shots": len(shots), "shots_without_samples": len(empty), "texture_width": int(atlas.width), "texture_height": int(atlas.height),
                     "uv_source": atlas.source, "charts": int(atlas.charts), "uv_overlaps": int(texels.overlaps),
                     "texels_per_unit": float(tpu),
                     "atlas_coverage": float(len(texels.face) / (atlas.width * atlas.height))})

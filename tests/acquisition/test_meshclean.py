@@ -70,6 +70,17 @@ def test_clean_mesh_is_returned_untouched():
     assert all(report[k] == 0 for k in report if k not in ("changed", "smoothing_steps"))
 
 
+def test_non_finite_vertex_or_bad_index_refused_not_dropped():
+    """pymeshlab would drop a NaN vertex and its faces without a word; the cleaner refuses."""
+    vertices, faces = scenes.icosphere(3, 0.05)
+    broken = vertices.copy()
+    broken[7, 1] = np.nan
+    with pytest.raises(meshclean.MeshPrepError, match=r"vertex 7 = \[.*nan"):
+        meshclean.clean_mesh(broken, faces)
+    with pytest.raises(meshclean.MeshPrepError, match="outside"):
+        meshclean.clean_mesh(vertices, np.concatenate([faces, [[0, 1, len(vertices)]]]))
+
+
 def test_taubin_smoothing_reduces_noise_without_shrinking():
     vertices, faces = scenes.icosphere(4, 0.05)
     noisy = vertices * (1 + 0.02 * np.random.default_rng(0).standard_normal((len(vertices), 1)))

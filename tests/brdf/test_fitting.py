@@ -1,4 +1,7 @@
+import warnings
+
 import numpy as np
+import pytest
 
 from pipeline.brdf import fitting as ft
 from pipeline.brdf import lafortune as lf
@@ -134,3 +137,38 @@ def test_censored_fit_recovers_the_clipped_lobe_height():
     assert abs(top(cens.params) - want) < 0.5 * abs(top(naive.params) - want)
     assert top(cens.params) > top(naive.params)
     np.testing.assert_allclose(cens.params[:, 3], exact.params[:, 3], rtol=0.1)
+
+
+def test_fit_revives_a_lobe_dead_in_some_channels():
+    """A warm start whose lobe died in G and B (zero value and gradient everywhere there) used
+    to stay stuck, explaining the white highlight of red enamel with cyan diffuse (gourd: error
+    0.76 -> 0.04 with the revived start); with ``revive_dead_lobes`` the fit also tries the live
+    lobe in every channel."""
+    truth = np.array([[0.14, -1.0, 1.0, 60.0], [0.03, -1.0, 1.0, 60.0], [0.02, -1.0, 1.0, 60.0]])
+    d = sy.make_lumitexels(truth[None], width=30, height=30, variation=0.0, noise=0.01, seed=5)
+    stuck = truth.copy()
+    stuck[1:, 0] = 0.5  # highlight energy put in diffuse
+    stuck[1:, 1:] = [0.05, 0.07, 180.0]  # base <= 0.07: (0.07)^180 is zero to the last digit
+    assert ft.has_dead_channel_lobe(stuck) and not ft.has_dead_channel_lobe(truth)
+    stays = ft.fit_brdf(d.offsets, d.u, d.v, d.r, init=stuck, maxeval=150)
+    assert stays.params[1, 0] > 0.2  # without the revived start the highlight stays in diffuse
+    fit = ft.fit_brdf(d.offsets, d.u, d.v, d.r, init=stuck, maxeval=150, revive_dead_lobes=True)
+    assert fit.error < 0.2 * stays.error
+    np.testing.assert_allclose(fit.params[:, 0], truth[:, 0], rtol=0.1, atol=0.003)
+    np.testing.assert_allclose(fit.params[:, 3], truth[:, 3], rtol=0.05)
+
+
+@pytest.mark.parametrize("material, seed, width, samples", [
+    ("gold", 0, 1, 3), ("gold", 3, 2, 2), ("white gloss", 0, 1, 3), ("gold", 4, 2, 2)])
+def test_fit_on_few_samples_stays_inside_the_parameter_box(material, seed, width, samples):
+    """A two-lobe fit to a few samples: SLSQP's line search in the whitened variables stepped to
+    log N > 709, where exp overflowed (a RuntimeWarning on the terminal; the last case ended in an
+    uncaught ``nlopt.runtime_error``). Now every evaluation is inside the box, without warnings."""
+    d = sy.make_lumitexels(sy.MATERIAL_LIBRARY[material][None], width=width, height=width,
+                           samples=samples, noise=0.05, seed=seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        fit = ft.fit_brdf(d.offsets, d.u, d.v, d.r, lobes=2)
+    assert np.all(np.isfinite(fit.params)) and np.isfinite(fit.error)
+    assert np.all(fit.params >= lf.lower_bounds(2) - 1e-9) and np.all(fit.params <= lf.upper_bounds(2) + 1e-9)
+    assert np.all(lf.energy_constraint(fit.params[None])[0] <= 1e-7)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils, UsdValidation, Vt
+from pxr import Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdUtils, UsdValidation, Vt
 
 from pipeline import conventions, textures, usdio
 from pipeline.brdf import lafortune
@@ -162,7 +162,7 @@ def strip(tmp_path_factory):
     manifest = _write_capture(root / "capture")
     folder = ObjectFolder(root / "out" / NAME)
     folder.path.mkdir(parents=True)
-    run_stage(folder, "capture", capture.Config(manifest=manifest), metrics=(1.0, "Z"))
+    run_stage(folder, "capture", capture.Config(manifest=manifest))
     run_stage(folder, "mesh")
     truth = _author_upstream(folder)
     result = run_stage(folder, "asset", asset.Config(gutter=GUTTER))
@@ -414,6 +414,9 @@ def test_tiled_copies_and_usdz_package(strip):
     stage = Usd.Stage.Open(str(package))
     assert stage.GetPrimAtPath(usdio.material_path(NAME)).HasAPI("LafortuneSVBRDFAPI")
     assert not stage.GetPrimAtPath(usdio.rig_path(NAME))
+    # Like the interface (tests/stages/test_rig.py), the package lights and films nothing.
+    prims = list(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)))
+    assert not [p.GetPath() for p in prims if p.IsA(UsdGeom.Camera) or p.HasAPI(UsdLux.LightAPI)]
     assert not (errors := _validation_errors(stage)), errors
     run_stage(folder, "asset", asset.Config(gutter=GUTTER))  # back to the module's default state
 

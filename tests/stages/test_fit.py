@@ -1,4 +1,5 @@
-"""The fit stage on the shared captures: materials separated, albedo recovered, report written.
+"""The fit stage: materials separated and albedo recovered on the shared captures, the report and
+layer written on a synthetic one.
 
 The blob (three materials with variation, 1 % noise) and the DiLiGenT ball (one material,
 real photographs) run through ingest -> lumitexels (reduced density for CI time) -> fit.
@@ -18,7 +19,7 @@ from pipeline.runner import ObjectFolder, run_stage
 from pipeline.stages import lumitexels as lumitexel_stage
 
 REPORT_KEYS = ("lumitexels", "samples_per_lumitexel", "clusters", "basis", "rms_single",
-               "rms_clusters", "rms_projected", "rms_pfa", "timings", "cluster_params")
+               "rms_clusters", "rms_projected", "rms_pfa", "cluster_params")
 
 
 def _prepared(manifest, out, density):
@@ -36,6 +37,12 @@ def blob_folder(tmp_path_factory, blob_dir):
 @pytest.fixture(scope="module")
 def blob_truth(blob_dir):
     return np.load(blob_dir / "truth.npz")
+
+
+@pytest.fixture(scope="module")
+def synth_folder(tmp_path_factory, synthetic_capture):
+    """The synthetic blob after lumitexels, for the stage's contract (report, layer)."""
+    return _prepared(synthetic_capture, tmp_path_factory.mktemp("fit_synth"), density=0.3)
 
 
 def _truth_figures(folder, truth):
@@ -83,17 +90,20 @@ def test_blob_materials_separated_and_albedo_recovered(blob_folder, blob_truth, 
         assert clusters == 2 * materials - 1
 
 
-def test_fit_report_and_layer(blob_folder):
-    run_stage(blob_folder, "fit", MaterialFitConfig(materials=3))
-    report = json.loads((blob_folder.path / "report.json").read_text())
+def test_fit_report_and_layer(synth_folder):
+    run_stage(synth_folder, "fit", MaterialFitConfig(materials=3))
+    report = json.loads((synth_folder.path / "report.json").read_text())
     for key in REPORT_KEYS:
         assert key in report, key
-    stage = blob_folder.open_stage()
-    prim = stage.GetPrimAtPath(usdio.pipeline_path("blob", "fit"))
+    # seconds per step live apart, so that report.json is the same bytes for the same input
+    assert "timings" not in report
+    assert "cluster" in json.loads((synth_folder.path / "timings.json").read_text())
+    stage = synth_folder.open_stage()
+    prim = stage.GetPrimAtPath(usdio.pipeline_path(synth_folder.name, "fit"))
     figures = usdio.get_figures(prim)
     assert figures["clusters"] == report["clusters"] and figures["rms_pfa"] == pytest.approx(report["rms_pfa"])
     assert prim.GetAttribute("svbrdf:lobeCount").Get() == report["lobes"]
-    arrays = usdio.read_arrays(stage, usdio.pipeline_path("blob", "fit"))
+    arrays = usdio.read_arrays(stage, usdio.pipeline_path(synth_folder.name, "fit"))
     assert arrays["weights"].shape[0] == report["lumitexels"] and np.all(np.asarray(arrays["weights"]) >= 0)
 
 

@@ -1,50 +1,62 @@
-"""Ingest (capture + mesh layers) on both shared captures and on a bracketed capture."""
+"""Ingest (capture + mesh layers) on synthetic captures: point lights, directional lights, brackets."""
 from __future__ import annotations
 
 import json
 
 import numpy as np
-from pxr import Usd, UsdGeom, UsdLux
+from pxr import UsdGeom, UsdLux
 
 from pipeline import usdio
 from pipeline.cli import main
+from pipeline.geometry.mesh import load_mesh
 from pipeline.imageio import convert_colour, read_linear, write_image
 from pipeline.manifest import load_manifest
+from pipeline.runner import ObjectFolder
+from pipeline.synth import SynthConfig
+
+#: A small sphere under directional lights (the DiLiGenT kind of rig), written by ``synthetic``.
+DIRECTIONAL = SynthConfig(shape="sphere", light="directional", shots=4, heldout=0, width=64, height=64,
+                          supersampling=1, truth_points=1000)
 
 
-def test_ingest_blob_cameras_lights_and_mesh(blob_dir, tmp_path, capsys):
-    assert main(["-q", "ingest", str(blob_dir / "capture.json"), "-o", str(tmp_path)]) == 0
-    stage = Usd.Stage.Open(str(tmp_path / "blob" / "blob.usda"))
-    capture = load_manifest(blob_dir / "capture.json")
+def test_ingest_point_light_cameras_lights_and_mesh(synthetic_capture, tmp_path, capsys):
+    assert main(["-q", "ingest", str(synthetic_capture), "-o", str(tmp_path)]) == 0
+    capture = load_manifest(synthetic_capture)
+    name = capture.name
+    stage = ObjectFolder(tmp_path / name).open_stage()  # rig on
     shots = usdio.read_shots(stage)
-    assert len(shots) == 24
+    assert len(shots) == len(capture.shots) > 1
     for original, read in zip(capture.shots, shots):
         np.testing.assert_allclose(read.camera.world_to_camera, original.camera.world_to_camera, atol=1e-9)
         np.testing.assert_allclose([read.camera.fx, read.camera.cx], [original.camera.fx, original.camera.cx], rtol=1e-6)
         np.testing.assert_allclose(read.light.position, original.light.position, atol=1e-9)
         np.testing.assert_allclose(read.light.intensity, original.light.intensity, rtol=1e-6)
         assert read.image == original.image
-    light = stage.GetPrimAtPath("/blob/Rig/shot_000/Light")
+    light = stage.GetPrimAtPath(f"/{name}/Rig/shot_000/Light")
     assert light.IsA(UsdLux.SphereLight)
     assert UsdLux.SphereLight(light).GetTreatAsPointAttr().Get() and UsdLux.SphereLight(light).GetRadiusAttr().Get() == 0
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/blob/Geom/Mesh"))
-    assert len(mesh.GetNormalsAttr().Get()) == 40962
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"/{name}/Geom/Mesh"))
+    assert len(mesh.GetNormalsAttr().Get()) == len(load_mesh(capture.mesh).vertices)
     extent = np.array(mesh.GetExtentAttr().Get())
     assert extent.shape == (2, 3) and np.all(extent[1] > extent[0])
-    assert main(["inspect", str(tmp_path / "blob")]) == 0
-    assert "24  (512x512)" in capsys.readouterr().out
+    assert main(["inspect", str(tmp_path / name)]) == 0
+    camera = capture.shots[0].camera
+    assert f"{len(shots)}  ({camera.width}x{camera.height})" in capsys.readouterr().out
 
 
-def test_ingest_ball_directional_lights(ball_dir, tmp_path, capsys):
-    assert main(["-q", "ingest", str(ball_dir / "capture.json"), "-o", str(tmp_path)]) == 0
-    stage = Usd.Stage.Open(str(tmp_path / "diligent_ball" / "diligent_ball.usda"))
-    capture = load_manifest(ball_dir / "capture.json")
+def test_ingest_directional_lights(synthetic, tmp_path, capsys):
+    manifest = synthetic(DIRECTIONAL)
+    assert main(["-q", "ingest", str(manifest), "-o", str(tmp_path)]) == 0
+    capture = load_manifest(manifest)
+    stage = ObjectFolder(tmp_path / capture.name).open_stage()
     shots = usdio.read_shots(stage)
-    assert stage.GetPrimAtPath("/diligent_ball/Rig/shot_000/Light").IsA(UsdLux.DistantLight)
+    assert stage.GetPrimAtPath(f"/{capture.name}/Rig/shot_000/Light").IsA(UsdLux.DistantLight)
+    assert len(shots) == len(capture.shots)
     for original, read in zip(capture.shots, shots):
+        assert read.light.kind == "directional"
         np.testing.assert_allclose(read.light.direction, original.light.direction, atol=1e-6)
         np.testing.assert_allclose(read.light.intensity, original.light.intensity, rtol=1e-6)
-    assert main(["inspect", str(tmp_path / "diligent_ball")]) == 0
+    assert main(["inspect", str(tmp_path / capture.name)]) == 0
     assert "directional" in capsys.readouterr().out
 
 
@@ -64,11 +76,12 @@ def test_ingest_bracketed_capture(small_capture, tmp_path, capsys):
     data["color_space"] = "srgb_tx"
     small_capture.write_text(json.dumps(data))
     assert main(["-q", "ingest", str(small_capture), "-o", str(tmp_path / "out")]) == 0
-    stage = Usd.Stage.Open(str(tmp_path / "out" / "blob" / "blob.usda"))
+    name = data["name"]
+    stage = ObjectFolder(tmp_path / "out" / name).open_stage()
     shots = usdio.read_shots(stage)
     assert [b.exposure for b in shots[1].brackets] == [1.0, 16.0, 256.0]
     assert shots[1].brackets[2].image == (folder / "images" / "shot1_e2.png").resolve()
     assert usdio.capture_settings(stage)["color_space"] == "srgb_tx"
     capsys.readouterr()
-    assert main(["inspect", str(tmp_path / "out" / "blob")]) == 0
+    assert main(["inspect", str(tmp_path / "out" / name)]) == 0
     assert "3 bracketed" in capsys.readouterr().out

@@ -1,6 +1,6 @@
-"""Lumitexel assembly: radiometry against the blob's truth, saturation on the DiLiGenT ball, cast
-shadows on a synthetic capture, and the conventions the table depends on (pixel centres, 1/d^2,
-st orientation, the exact texel <-> surface map)."""
+"""Lumitexel assembly: radiometry against the blob's truth (rendered by Mitsuba), saturation on
+the DiLiGenT ball, the table's layout, cast shadows on synthetic captures, and the conventions the
+table depends on (pixel centres, 1/d^2, st orientation, the exact texel <-> surface map)."""
 from __future__ import annotations
 
 import json
@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 
 from pipeline import conventions, usdio
 from pipeline.brdf import lafortune
-from pipeline.geometry.mesh import interpolate
+from pipeline.geometry.mesh import interpolate, load_mesh
 from pipeline.geometry.raycast import RayCaster
 from pipeline.imageio import read_linear
 from pipeline.manifest import Camera, Light, Shot
@@ -30,7 +30,7 @@ def assemble(manifest: Path, out: Path, config: lumitexels.Config):
     name = json.loads(Path(manifest).read_text())["name"]
     folder = ObjectFolder(out / name)
     folder.path.mkdir(parents=True)
-    run_stage(folder, "capture", capture.Config(manifest=Path(manifest)), metrics=(1.0, "Z"))
+    run_stage(folder, "capture", capture.Config(manifest=Path(manifest)))
     run_stage(folder, "mesh")
     result = run_stage(folder, "lumitexels", config)
     assert result["status"] == "ran"
@@ -68,6 +68,13 @@ def robust_spread(x):
     return 1.4826 * np.median(np.abs(x - np.median(x)))
 
 
+# --------------------------------------------------------------------------- the table: layout, st, visibility
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory, synthetic_capture):
+    # density 1: ~19k lumitexels, ~4k samples per shot, in about a second (numba compiled).
+    return assemble(synthetic_capture, tmp_path_factory.mktemp("synth"), lumitexels.Config(density=1.0))
+
+
 # --------------------------------------------------------------------------- the blob: radiometry
 @pytest.fixture(scope="module")
 def blob(tmp_path_factory, blob_dir):
@@ -89,8 +96,8 @@ def test_blob_samples_match_the_true_brdf(blob, blob_dir):
     assert robust_spread(ratio[frontal].mean(axis=1)) < 0.015
 
 
-def test_blob_table_layout_and_consistency(blob):
-    figures, arrays, _ = blob
+def test_table_layout_and_consistency(synth):
+    figures, arrays, _ = synth
     assert set(LAYOUT) <= set(arrays)
     count = len(arrays["face"])
     total = int(arrays["offsets"][-1])
@@ -124,17 +131,19 @@ def test_blob_table_layout_and_consistency(blob):
     assert np.isfinite(np.asarray(arrays["r"])).all() and (np.asarray(arrays["r"]) > -0.1).all()
 
 
-def test_blob_texel_to_surface_map_is_exact_through_the_st_primvar(blob):
-    figures, arrays, stage = blob
+def test_texel_to_surface_map_is_exact_through_the_st_primvar(synth, synthetic_capture):
+    figures, arrays, stage = synth
     width, height = figures["texture_width"], figures["texture_height"]
-    prim = stage.GetPrimAtPath(usdio.pipeline_path("blob", "lumitexels"))
+    name = stage.GetDefaultPrim().GetName()
+    prim = stage.GetPrimAtPath(usdio.pipeline_path(name, "lumitexels"))
     assert prim.GetAttribute("svbrdf:textureWidth").Get() == width
     assert prim.GetAttribute("svbrdf:textureHeight").Get() == height
     mesh = usdio.read_mesh(stage)
     face, bary = np.asarray(arrays["face"]), np.asarray(arrays["bary"]).astype(np.float64)
     # position = barycentric interpolation of the (untouched) mesh.
     np.testing.assert_allclose(arrays["position"], interpolate(mesh.vertices, mesh.faces, face, bary), atol=1e-6)
-    assert len(mesh.faces) == 81920 and len(mesh.vertices) == 40962
+    source = load_mesh(synthetic_capture.parent / "mesh.ply")
+    assert len(mesh.faces) == len(source.faces) and len(mesh.vertices) == len(source.vertices)
     # The lumitexel's point, mapped to UV through primvars:st (as a renderer reads it), lands at
     # the centre of its texel: st (0, 0) lower-left, texel row 0 at the top.
     uv, corners = usdio.read_st(stage)
@@ -148,25 +157,26 @@ def test_blob_texel_to_surface_map_is_exact_through_the_st_primvar(blob):
     assert np.array_equal(np.floor(conventions.st_to_texel(st, width, height)).astype(int), texel)
 
 
-def test_blob_st_primvar_is_facevarying_and_indexed(blob):
-    _, _, stage = blob
+def test_st_primvar_is_facevarying_and_indexed(synth):
+    _, _, stage = synth
     from pxr import UsdGeom
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/blob/Geom/Mesh"))
+    name = stage.GetDefaultPrim().GetName()
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"/{name}/Geom/Mesh"))
     primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
     assert primvar.GetInterpolation() == UsdGeom.Tokens.faceVarying and primvar.IsIndexed()
     assert primvar.GetTypeName() == "texCoord2f[]"
-    assert len(primvar.GetIndices()) == 3 * 81920
+    assert len(primvar.GetIndices()) == 3 * len(mesh.GetFaceVertexCountsAttr().Get())
     # The lumitexel layer authors st only: points and topology come from the mesh layer.
     layer = Usd.Stage.Open(str(Path(stage.GetRootLayer().realPath).parent / "lumitexels.usda")).GetRootLayer()
-    spec = layer.GetPrimAtPath("/blob/Geom/Mesh")
+    spec = layer.GetPrimAtPath(f"/{name}/Geom/Mesh")
     assert set(spec.attributes.keys()) == {"primvars:st", "primvars:st:indices"}
 
 
-def test_blob_depth_visibility_agrees_with_rays(blob):
+def test_depth_visibility_agrees_with_rays(synth):
     from pipeline.geometry.mesh import face_normals
     from pipeline.geometry.sampling import depth_buffer
 
-    _, arrays, stage = blob
+    _, arrays, stage = synth
     mesh = usdio.read_mesh(stage)
     shot = usdio.read_shots(stage)[3]
     face = np.asarray(arrays["face"])
@@ -182,7 +192,7 @@ def test_blob_depth_visibility_agrees_with_rays(blob):
     rows = samples_of(arrays)[np.asarray(arrays["shot"]) == shot.index]
     assert np.array_equal(rows, rays.lumitexel)
     same = np.intersect1d(rays.lumitexel, depth.lumitexel)
-    assert len(same) >= 0.999 * max(len(rays.lumitexel), len(depth.lumitexel)) > 5000
+    assert len(same) >= 0.999 * max(len(rays.lumitexel), len(depth.lumitexel)) > 2000
     assert sum(rays.rejected.values()) == sum(depth.rejected.values())
 
 

@@ -50,10 +50,18 @@ def reset_scene():
 
 
 def import_asset(path: Path) -> list[str]:
-    """Import the USD asset; returns a report of the imported Principled BSDF inputs."""
-    # Only the mesh and its material: the asset also carries the capture rig (training cameras
-    # and lights), which would light the held-out shot too.
-    bpy.ops.wm.usd_import(filepath=str(path), import_cameras=False, import_lights=False)
+    """Import the USD asset as a user does; returns a report of the imported Principled BSDF inputs.
+
+    The importer's default options (cameras and lights on), nothing filtered here: the published
+    interface must bring no camera or light of its own (its ``rig`` variant defaults to ``off``,
+    docs/asset.md). A stray one would light the held-out shot too, so it is refused, named.
+    """
+    bpy.ops.wm.usd_import(filepath=str(path))
+    stray = sorted(f"{o.name} ({o.type})" for o in bpy.data.objects if o.type in ("CAMERA", "LIGHT"))
+    if stray:
+        raise SystemExit(f"{path}: the import brought {len(stray)} cameras / lights of its own "
+                         f"({', '.join(stray[:4])}{', ...' if len(stray) > 4 else ''}); a published "
+                         "asset must carry none (is its rig variant set to 'on'?)")
     report = []
     for material in bpy.data.materials:
         if not material.use_nodes:

@@ -1,0 +1,96 @@
+"""Energy conservation: directional albedo of Lafortune BRDFs, and the clamp of fitted assets."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.brdf import lafortune as lf
+from pipeline.brdf import plausibility as pl
+
+
+def brute_albedo(params, cos_incident, n=600):
+    """Directional albedo by a midpoint rule over the hemisphere (independent of the closed
+    form): dense enough for the lobes below (N <= 200 away from a sharp peak at the grid)."""
+    theta = (np.arange(n) + 0.5) / n * np.pi / 2
+    phi = (np.arange(2 * n) + 0.5) / (2 * n) * 2 * np.pi
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    v = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).reshape(-1, 3)
+    solid_angle = (np.sin(t) * (np.pi / 2 / n) * (np.pi / n)).ravel()
+    u = np.array([np.sqrt(1 - cos_incident ** 2), 0.0, cos_incident])
+    f = lf.evaluate(params, np.repeat(u[None], len(v), 0), v)
+    return (f * v[:, 2:3] * solid_angle[:, None]).sum(0)
+
+
+BRDFS = {
+    "red plastic": [[0.145, -0.995, 0.995, 41.0]] * 3,
+    "broad off-specular": [[0.05, -0.6, 0.9, 3.0]] * 3,
+    "retro-reflective": [[0.02, 0.8, 0.8, 8.0]] * 3,
+    "two lobes": [[0.03, -1.0, 1.0, 80.0, -0.7, 0.8, 4.0]] * 3,
+}
+
+
+@pytest.mark.parametrize("name", list(BRDFS))
+@pytest.mark.parametrize("cos_incident", [1.0, 0.6, 0.2, 0.05])
+def test_directional_albedo_matches_hemisphere_quadrature(name, cos_incident):
+    params = np.array(BRDFS[name], dtype=np.float64)
+    closed = lf.directional_albedo(params, np.array([cos_incident]))[:, 0]
+    assert closed == pytest.approx(brute_albedo(params, cos_incident), rel=2e-3, abs=1e-5)
+
+
+def test_sharp_lobe_albedo_is_its_energy():
+    """A very sharp mirror lobe at normal incidence: the integral tends to c^N 2 pi / (N + 1)."""
+    params = np.array([[0.0, -1.0, 1.0, 5000.0]] * 3)
+    albedo = lf.directional_albedo(params, np.array([1.0]))[0, 0]
+    assert albedo == pytest.approx(2 * np.pi / 5001, rel=1e-3)
+
+
+def test_scale_brdfs_scales_values_exactly():
+    rng = np.random.default_rng(1)
+    params = np.array(BRDFS["two lobes"], dtype=np.float64)
+    u = rng.normal(size=(50, 3)); u[:, 2] = np.abs(u[:, 2]); u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = rng.normal(size=(50, 3)); v[:, 2] = np.abs(v[:, 2]); v /= np.linalg.norm(v, axis=1, keepdims=True)
+    scaled = pl.scale_brdfs(params, 0.37)
+    np.testing.assert_allclose(lf.evaluate(scaled, u, v), 0.37 * lf.evaluate(params, u, v), rtol=1e-9)
+
+
+def test_conserve_energy_bounds_bases_and_blends_and_keeps_plausible_texels():
+    # cluster 0: a basis BRDF reflecting 1.9x what it receives; cluster 1: two plausible bases
+    # that a texel stacks (weights 1 + 1) and a texel that uses one of them (untouched)
+    too_bright = [[0.5, -1.0, 1.0, 20.0]] * 3
+    glossy = [[0.1, -0.99, 0.99, 30.0]] * 3
+    matte = [[0.15, -0.5, 0.5, 2.0]] * 3
+    basis = np.array([[too_bright, glossy], [glossy, matte]], dtype=np.float64)
+    count = np.array([2, 2])
+    weights = np.array([[1.0, 0.0], [1.0, 1.0], [0.5, 0.3]], np.float32)
+    cluster = np.array([0, 1, 1])
+    assert pl.max_albedo(basis[0, 0]) > 1.5 and pl.max_albedo(basis[1, 1]) < 1.0
+    new_basis, new_weights, figures = pl.conserve_energy(basis, count, weights, cluster)
+    assert pl.max_albedo(new_basis).max() <= 1.0 + 1e-9
+    for texel in range(3):
+        albedo = np.stack([sum(new_weights[texel, b] * brute_albedo(new_basis[cluster[texel], b], c) for b in range(2))
+                           for c in (1.0, 0.5, 0.1)])
+        assert albedo.max() <= 1.0 + 2e-3, (texel, albedo.max())
+    # the plausible texel is exactly as it was; the stacked one only scaled
+    np.testing.assert_array_equal(new_weights[2], weights[2])
+    assert new_weights[1, 0] == pytest.approx(new_weights[1, 1])
+    assert figures["scaled_basis"] == 1 and figures["scaled_texels"] == pytest.approx(2 / 3)
+
+
+def test_fitted_materials_conserve_energy_at_random_texels():
+    """The property the asset promises with ``conserve_energy``: random texels' BRDFs (their
+    blend of their cluster's bases) reflect at most what they receive, by an independent
+    hemisphere quadrature; and the bound is not vacuous here (the data are brighter than 1)."""
+    from pipeline.brdf import synthetic as sy
+    from pipeline.brdf.materials import MaterialFitConfig, fit_materials
+
+    bright = np.array([[[0.3, -1.02, 1.02, 90.0]] * 3, [[0.05, 0.0, 0.0, 1.0]] * 3])  # albedo ~1.5, ~0.16
+    data = sy.make_lumitexels(bright, width=24, height=24, samples=(6, 10), seed=3)
+    fit = fit_materials(data.offsets, data.u, data.v, data.r, data.texel,
+                        MaterialFitConfig(materials=2, conserve_energy=True, projection="texture"))
+    rng = np.random.default_rng(0)
+    texels = rng.choice(len(fit.cluster), 12, replace=False)
+    bases = fit.basis_params[fit.cluster[texels]].astype(np.float64)  # (12, B, 3, P)
+    for texel, weights, basis in zip(texels, fit.weights[texels], bases):  # albedo is linear in them
+        albedo = [sum(w * brute_albedo(b, c) for w, b in zip(weights, basis)) for c in (1.0, 0.7, 0.3, 0.1)]
+        assert np.max(albedo) <= 1.0 + 3e-3, (texel, np.max(albedo))
+    assert fit.energy_scaled_texels > 0.2  # the glossy half was brighter than physics allows

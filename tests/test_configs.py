@@ -98,6 +98,19 @@ def test_ranges_and_types_are_checked_when_a_config_is_built(config_cls, values,
     assert str(error.value) == message and isinstance(error.value, StageError)
 
 
+@pytest.mark.parametrize("stage, values, message", [
+    ("mesh", {"subdivision_scheme": "smooth"}, "mesh: subdivision_scheme = 'smooth': expected one of"),
+    ("hdr", {"low": 0.5}, "hdr: low = 0.5: expected a number >= 0 and < 0.5"),
+    ("meshprep", {"target_faces": -1}, "meshprep: target_faces = -1: expected an integer >= 0"),
+    ("poses", {"ratio": 1.5}, "poses: ratio = 1.5: expected a number > 0 and <= 1"),
+    ("lights", {"highlight_window": 0}, "lights: highlight_window = 0: expected an integer >= 1"),
+])
+def test_every_stage_checks_its_config_with_its_own_error(stage, values, message):
+    with pytest.raises(StageError) as error:
+        stage_module(stage).Config(**values)
+    assert type(error.value) is not StageError and str(error.value).startswith(message)
+
+
 def test_values_within_range_pass_numpy_numbers_included():
     config = MaterialFitConfig(materials=np.int64(3), tau=np.float32(0.25), lobes="auto", surface_levels=[1.0, 0.5])
     assert config.materials == 3 and lumitexels.Config(density=2, footprint=3).density == 2

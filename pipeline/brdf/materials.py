@@ -154,9 +154,7 @@ class MaterialFitConfig:
     revive_dead_lobes: bool = False
     """Every warm-started fit whose start has a lobe alive in one colour channel and dead in
     another (zero value and gradient: it never comes back) also tries the live lobe in every
-    channel (:func:`fitting.shared_lobe_start`). It fits better everywhere, but off by default
-    until the segmentation holds: on the shared gourd captures the better lobes, given to the
-    twin materials the clusters merge, relight worse (docs/stages.md)."""
+    channel (:func:`fitting.shared_lobe_start`). Off by default: why, in docs/stages.md."""
     coherent_labels: bool = False
     """Relabel lumitexels by a graph cut over the surface alternated with per-label refits
     (:mod:`labels`): a texel that never saw its highlight takes the material of neighbours that
@@ -167,9 +165,7 @@ class MaterialFitConfig:
     """Most graph-cut / refit alternations of the coherent labels."""
     conserve_energy: bool = False
     """Scale basis BRDFs and texel weights so that no directional albedo exceeds 1
-    (:mod:`plausibility`). Off by default: the shared synthetic captures' own Lafortune truth
-    exceeds 1 (gourd silver up to 1.28, blob gold up to 1.09), and the bound then costs their
-    highlights (docs/stages.md)."""
+    (:mod:`plausibility`). Off by default: why, in docs/stages.md."""
 
     def __post_init__(self):
         check_config(self, FitError, "fit")

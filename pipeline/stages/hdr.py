@@ -19,10 +19,12 @@ lumitexel stage drops them exactly as it drops clipped pixels of a single photog
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 from pxr import Sdf
 
+from ..configs import NonNegativeFloat, PositiveInt, Range, check_config
 from .. import imageio, usdio
 from ..acquisition import hdr
 from ..manifest import Bracket
@@ -30,6 +32,10 @@ from ..runner import StageError
 
 NAME = "hdr"
 VERSION = 1
+
+
+class HdrStageError(StageError):
+    """The hdr stage cannot run: a bad option (raised when the config is built) or bad data."""
 
 
 @dataclass(frozen=True)
@@ -41,20 +47,23 @@ class Config:
     """Recover the camera response from the brackets (Debevec-Malik) even when the manifest's
     colour space is known. Always done for ``color_space: "unknown"``."""
 
-    low: float = 0.02
+    low: Annotated[float, Range(ge=0, lt=0.5)] = 0.02
     """Near-black code level (file units, 0..1): codes at or below it get no weight."""
 
-    response_samples: int = 300
+    response_samples: PositiveInt = 300
     """Pixels per shot sampled for response recovery (stratified over brightness)."""
 
-    response_smoothness: float = 100.0
+    response_smoothness: NonNegativeFloat = 100.0
     """Debevec-Malik lambda: weight of the response curve's second differences."""
 
-    response_levels: int = 256
+    response_levels: Annotated[int, Range(ge=2)] = 256
     """Code levels of a recovered response (16-bit files are binned to it)."""
 
     seed: int = 0
     """Seed of the pixel sampling for response recovery (same input, same bytes)."""
+
+    def __post_init__(self):
+        check_config(self, HdrStageError, NAME)
 
 
 def applies(ctx, config: Config) -> bool:
@@ -64,9 +73,7 @@ def applies(ctx, config: Config) -> bool:
 
 def _check_config(config: Config) -> None:
     if not imageio.colour_space_known(config.working_space):
-        raise StageError(f"hdr: working_space {config.working_space!r} is not an OCIO colour space of {imageio.OCIO_CONFIG}")
-    if not 0.0 <= config.low < 0.5:
-        raise StageError(f"hdr: low must be in [0, 0.5), got {config.low}")
+        raise HdrStageError(f"hdr: working_space {config.working_space!r} is not an OCIO colour space of {imageio.OCIO_CONFIG}")
 
 
 def _recover(shots, config: Config) -> hdr.Response:
@@ -75,11 +82,11 @@ def _recover(shots, config: Config) -> hdr.Response:
     samples = [hdr.response_samples_from_files(shot.brackets, config.response_samples, rng)
                for shot in shots if len(shot.brackets) > 1]
     if not samples:
-        raise StageError("hdr: response recovery needs shots with two or more brackets; none has")
+        raise HdrStageError("hdr: response recovery needs shots with two or more brackets; none has")
     try:
         return hdr.recover_response(samples, config.response_levels, config.response_smoothness, config.low, 1.0)
     except hdr.HdrError as error:
-        raise StageError(f"hdr: {error}") from None
+        raise HdrStageError(f"hdr: {error}") from None
 
 
 def run(ctx, config: Config) -> dict:
@@ -100,7 +107,7 @@ def run(ctx, config: Config) -> dict:
             merged = hdr.merge_files(brackets, colour_space, settings["saturation"], config.working_space,
                                      config.low, response)
         except (hdr.HdrError, imageio.ImageError) as error:
-            raise StageError(f"hdr: {shot.name}: {error}") from None
+            raise HdrStageError(f"hdr: {shot.name}: {error}") from None
         radiance = merged.radiance.copy()
         radiance[merged.clipped] = np.inf
         path = imageio.write_image(out / f"{shot.name}.exr", radiance, dtype="float")

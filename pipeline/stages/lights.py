@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf
 
+from ..configs import PositiveFloat, PositiveInt, check_config
 from .. import imageio, usdio
 from ..acquisition import lights as calib
 from ..acquisition.hdr import Response
@@ -41,22 +42,29 @@ NAME = "lights"
 VERSION = 1
 
 
+class LightsError(StageError):
+    """The lights stage cannot run: a bad option (raised when the config is built) or bad data."""
+
+
 @dataclass(frozen=True)
 class Config:
     enabled: bool = True
     """Run when the manifest has a ``calibration`` section (False: never)."""
 
-    highlight_window: int = 6
+    highlight_window: PositiveInt = 6
     """Half size (pixels) of the window around a highlight's peak used for its centroid."""
 
-    max_ray_rms_mm: float = 2.0
+    max_ray_rms_mm: PositiveFloat = 2.0
     """Refuse a light position whose highlight rays pass further than this (RMS, millimetres)."""
 
-    max_card_residual: float = 0.1
+    max_card_residual: PositiveFloat = 0.1
     """Refuse a grey-card fit whose relative RMS residual exceeds this (noise, glare, wrong card)."""
 
-    max_position_change_mm: float = 200.0
+    max_position_change_mm: PositiveFloat = 200.0
     """Refuse a calibrated light position further than this from the manifest's (a wrong shot index)."""
+
+    def __post_init__(self):
+        check_config(self, LightsError, NAME)
 
 
 # --------------------------------------------------------------------------- the manifest extension
@@ -74,7 +82,7 @@ class CalibrationImage:
 def _manifest_data(ctx) -> tuple[dict, Path]:
     prim = ctx.stage.GetPrimAtPath(usdio.pipeline_path(ctx.name, "capture"))
     if not prim:
-        raise StageError("lights: no capture layer; run `svbrdf ingest` first")
+        raise LightsError("lights: no capture layer; run `svbrdf ingest` first")
     path = Path(prim.GetAttribute("svbrdf:manifest").Get().path)
     return json.loads(path.read_text()), path
 
@@ -121,7 +129,7 @@ def parse_calibration(data: dict, manifest: Path, shots: dict) -> dict:
     section = data.get("calibration")
     result = {}
     if not isinstance(section, dict):
-        raise StageError(f"{manifest}: calibration: expected an object")
+        raise LightsError(f"{manifest}: calibration: expected an object")
     folder = manifest.parent
     if "mirror_spheres" in section:
         mirror = section["mirror_spheres"]
@@ -153,7 +161,7 @@ def parse_calibration(data: dict, manifest: Path, shots: dict) -> dict:
         result["card"] = {"albedo": albedo, "centre": centre, "normal": normal, "radius": radius, "shots": targets,
                           "images": _images(check, card, where, folder, shots, allow_light=True)}
     if check.problems:
-        raise StageError("\n".join(check.problems))
+        raise LightsError("\n".join(check.problems))
     return result
 
 
@@ -187,14 +195,14 @@ def _decode(item: CalibrationImage, data: dict, response: Response | None) -> tu
     try:
         if colour == "unknown":
             if response is None:
-                raise StageError(f"lights: {item.image}: color_space is 'unknown' and no response was recovered "
+                raise LightsError(f"lights: {item.image}: color_space is 'unknown' and no response was recovered "
                                  "(run the hdr stage on bracketed shots, or give the manifest's color_space)")
             raw, info = imageio.read_raw(item.image)
             clipped = (raw >= imageio.saturation_level(info, saturation)).any(axis=2)
             return response.linearise(raw) / item.exposure, clipped
         pixels, clipped = imageio.read_linear(item.image, colour, saturation)
     except imageio.ImageError as error:
-        raise StageError(f"lights: {error}") from None
+        raise LightsError(f"lights: {error}") from None
     return pixels / np.float32(item.exposure), clipped
 
 
@@ -207,7 +215,7 @@ def _calibrate_positions(parsed, shots, data, response, config: Config, metres: 
     for index, items in sorted(groups.items()):
         shot = shots[index]
         if shot.light.kind != "point":
-            raise StageError(f"lights: shot {index}: mirror spheres calibrate point lights; this light is directional")
+            raise LightsError(f"lights: shot {index}: mirror spheres calibrate point lights; this light is directional")
         points, directions = [], []
         for item in items:
             image, _ = _decode(item, data, response)
@@ -220,13 +228,13 @@ def _calibrate_positions(parsed, shots, data, response, config: Config, metres: 
         try:
             fit = calib.triangulate_rays(np.array(points).reshape(-1, 3), np.array(directions).reshape(-1, 3))
         except calib.CalibrationError as error:
-            raise StageError(f"lights: {shot.name}: {error} ({len(items)} mirror-sphere images)") from None
+            raise LightsError(f"lights: {shot.name}: {error} ({len(items)} mirror-sphere images)") from None
         if fit.rms_distance * metres * 1e3 > config.max_ray_rms_mm:
-            raise StageError(f"lights: {shot.name}: highlight rays miss the fitted light by {fit.rms_distance * metres * 1e3:.2f} mm "
+            raise LightsError(f"lights: {shot.name}: highlight rays miss the fitted light by {fit.rms_distance * metres * 1e3:.2f} mm "
                              f"RMS (> max_ray_rms_mm {config.max_ray_rms_mm}); check sphere centres/radii and the cameras")
         change = np.linalg.norm(fit.position - shot.light.position) * metres * 1e3
         if change > config.max_position_change_mm:
-            raise StageError(f"lights: {shot.name}: calibrated position is {change:.0f} mm from the manifest's "
+            raise LightsError(f"lights: {shot.name}: calibrated position is {change:.0f} mm from the manifest's "
                              f"(> max_position_change_mm {config.max_position_change_mm}); wrong 'shot' index?")
         fits[index] = (fit, shot.light.position.copy())
     return fits
@@ -247,9 +255,9 @@ def _calibrate_intensity(card, shots, positions, data, response, config: Config)
     try:
         fit = calib.fit_intensity(observations, card["albedo"])
     except calib.CalibrationError as error:
-        raise StageError(f"lights: {error}") from None
+        raise LightsError(f"lights: {error}") from None
     if fit.residual > config.max_card_residual:
-        raise StageError(f"lights: grey card fit residual {fit.residual:.3f} > max_card_residual {config.max_card_residual}: "
+        raise LightsError(f"lights: grey card fit residual {fit.residual:.3f} > max_card_residual {config.max_card_residual}: "
                          "check albedo, plane, radius (inside the card) and the light")
     return fit
 

@@ -6,24 +6,33 @@ extent, in the manifest's world frame (no transform).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 from pathlib import Path
 
 import numpy as np
 from pxr import Sdf, UsdGeom, Vt
 
+from ..configs import check_config
 from .. import usdio
 from ..geometry.mesh import load_mesh
-from ..runner import file_digest
+from ..runner import StageError, file_digest
 
 NAME = "mesh"
 VERSION = 1
 
 
+class MeshStageError(StageError):
+    """The mesh stage cannot run: a bad option (raised when the config is built) or bad data."""
+
+
 @dataclass(frozen=True)
 class Config:
-    subdivision_scheme: str = "none"
+    subdivision_scheme: Literal["none", "catmullClark", "loop", "bilinear"] = "none"
     """USD ``subdivisionScheme`` of the mesh. Scans are final triangles: "none" keeps renderers
     from smoothing them (and from moving the surface the BRDF was measured on)."""
+
+    def __post_init__(self):
+        check_config(self, MeshStageError, NAME)
 
 
 def mesh_file(ctx) -> Path:

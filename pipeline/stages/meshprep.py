@@ -13,9 +13,11 @@ bit-identical, and the figures say ``changed = False``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 
+from ..configs import Fraction, NonNegativeFloat, NonNegativeInt, PositiveFloat, Range, check_config
 from .. import usdio
 from ..acquisition import meshclean
 from ..geometry.mesh import vertex_normals
@@ -24,6 +26,10 @@ from .mesh import author_mesh
 
 NAME = "meshprep"
 VERSION = 1
+
+
+class MeshPrepStageError(StageError):
+    """The meshprep stage cannot run: a bad option (raised when the config is built) or bad data."""
 
 
 @dataclass(frozen=True)
@@ -37,16 +43,16 @@ class Config:
     remove_zero_area_faces: bool = True
     """Remove degenerate faces (zero area, to the tolerance ``degenerate_height``)."""
 
-    degenerate_height: float = 1e-5
+    degenerate_height: NonNegativeFloat = 1e-5
     """A face is degenerate when its height is below this fraction of its longest edge."""
 
     repair_non_manifold_edges: bool = True
     """Remove the fewest faces that leave every edge with at most two faces."""
 
-    min_component_fraction: float = 0.002
+    min_component_fraction: Annotated[float, Range(ge=0, lt=0.5)] = 0.002
     """Remove disconnected pieces with fewer than this fraction of the faces (0: keep all)."""
 
-    taubin_steps: int = 0
+    taubin_steps: NonNegativeInt = 0
     """Taubin smoothing iterations (0: none). Smoothing moves the surface: use on noisy scans only."""
 
     taubin_lambda: float = 0.5
@@ -55,18 +61,23 @@ class Config:
     taubin_mu: float = -0.53
     """Taubin inflate factor (negative, |mu| > lambda)."""
 
-    target_faces: int = 0
+    target_faces: NonNegativeInt = 0
     """Decimate to about this many faces (0: no decimation by count)."""
 
-    max_error: float = 0.0
+    max_error: NonNegativeFloat = 0.0
     """Decimate as far as possible while every input vertex stays within this distance (world
     units) of the new surface (0: no decimation by error). Exclusive with ``target_faces``."""
 
-    min_silhouette_iou: float = 0.98
+    min_silhouette_iou: Fraction = 0.98
     """A decimated or smoothed mesh must keep at least this silhouette IoU in every shot."""
 
-    silhouette_scale: float = 0.25
+    silhouette_scale: PositiveFloat = 0.25
     """Resolution factor of the silhouette check (of each shot's image size)."""
+
+    def __post_init__(self):
+        check_config(self, MeshPrepStageError, NAME)
+        if self.target_faces and self.max_error:
+            raise MeshPrepStageError("meshprep: give target_faces or max_error, not both")
 
 
 def _options(config: Config) -> meshclean.CleanOptions:
@@ -78,17 +89,7 @@ def _options(config: Config) -> meshclean.CleanOptions:
         taubin_lambda=config.taubin_lambda, taubin_mu=config.taubin_mu)
 
 
-def _check(config: Config) -> None:
-    if config.target_faces and config.max_error:
-        raise StageError("meshprep: give target_faces or max_error, not both")
-    if config.target_faces < 0 or config.max_error < 0 or config.taubin_steps < 0:
-        raise StageError("meshprep: target_faces, max_error and taubin_steps must be >= 0")
-    if not 0 <= config.min_component_fraction < 0.5:
-        raise StageError(f"meshprep: min_component_fraction must be in [0, 0.5), got {config.min_component_fraction}")
-
-
 def run(ctx, config: Config) -> dict:
-    _check(config)
     mesh = usdio.read_mesh(ctx.stage)
     before = (mesh.vertices, mesh.faces)
     try:
@@ -99,7 +100,7 @@ def run(ctx, config: Config) -> dict:
                                                         config.max_error or None)
             report["changed"] = report["changed"] or len(faces) != len(before[1])
     except meshclean.MeshPrepError as exc:
-        raise StageError(f"meshprep: {exc}") from None
+        raise MeshPrepStageError(f"meshprep: {exc}") from None
     figures = {"vertices_before": len(before[0]), "faces_before": len(before[1]),
                "vertices_after": len(vertices), "faces_after": len(faces),
                **{k: v for k, v in report.items()}, "decimation_error": error}
@@ -110,7 +111,7 @@ def run(ctx, config: Config) -> dict:
         worst = int(np.argmin(ious))
         figures["min_silhouette_iou"] = float(ious[worst])
         if ious[worst] < config.min_silhouette_iou:
-            raise StageError(f"meshprep: silhouette IoU {ious[worst]:.4f} in {shots[worst].name} is below "
+            raise MeshPrepStageError(f"meshprep: silhouette IoU {ious[worst]:.4f} in {shots[worst].name} is below "
                              f"min_silhouette_iou {config.min_silhouette_iou}; decimate less (target_faces / "
                              "max_error) or smooth less. Nothing written.")
     if report["changed"]:

@@ -12,11 +12,13 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass
+from typing import Annotated
 from pathlib import Path
 
 import numpy as np
 from pxr import Sdf
 
+from ..configs import PositiveFloat, PositiveInt, Range, check_config
 from .. import conventions, imageio, usdio
 from ..acquisition import poses as refine
 from ..runner import StageError
@@ -28,6 +30,10 @@ VERSION = 1
 _OPTIONS, _LIMITS = refine.RefineOptions(), refine.Limits()
 
 
+class PosesError(StageError):
+    """The poses stage cannot run: a bad option (raised when the config is built) or bad data."""
+
+
 @dataclass(frozen=True)
 class Config:
     enabled: bool = False
@@ -36,41 +42,44 @@ class Config:
     refine_focal: bool = _OPTIONS.refine_focal
     """Also refine each camera's focal length (fx and fy by one factor; principal point fixed)."""
 
-    max_features: int = _OPTIONS.max_features
+    max_features: PositiveInt = _OPTIONS.max_features
     """SIFT features per image."""
 
-    ratio: float = _OPTIONS.ratio
+    ratio: Annotated[float, Range(gt=0, le=1)] = _OPTIONS.ratio
     """Lowe's ratio test threshold for descriptor matches."""
 
-    min_pair_matches: int = _OPTIONS.min_pair_matches
+    min_pair_matches: PositiveInt = _OPTIONS.min_pair_matches
     """A pair of shots needs this many verified matches to contribute."""
 
-    ransac_px: float = _OPTIONS.ransac_px
+    ransac_px: PositiveFloat = _OPTIONS.ransac_px
     """Essential-matrix RANSAC inlier threshold (pixels)."""
 
-    triangulation_gate_px: float = _OPTIONS.triangulation_gate_px
+    triangulation_gate_px: PositiveFloat = _OPTIONS.triangulation_gate_px
     """Tracks reprojecting worse than this with the initial poses are dropped (pixels)."""
 
-    outlier_px: float = _OPTIONS.outlier_px
+    outlier_px: PositiveFloat = _OPTIONS.outlier_px
     """Observations worse than this after the first bundle adjustment are dropped (pixels)."""
 
-    max_reprojection_px: float = _LIMITS.max_reprojection_px
+    max_reprojection_px: PositiveFloat = _LIMITS.max_reprojection_px
     """Refuse a refinement whose RMS reprojection error stays above this (pixels)."""
 
-    min_observations: int = _LIMITS.min_observations
+    min_observations: PositiveInt = _LIMITS.min_observations
     """Refuse when a shot keeps fewer feature observations than this."""
 
-    max_surface_px: float = _LIMITS.max_surface_px
+    max_surface_px: PositiveFloat = _LIMITS.max_surface_px
     """Refuse when the refined points lie further than this off the mesh (RMS, in pixel footprints)."""
 
-    max_scale_change: float = _LIMITS.max_scale_change
+    max_scale_change: PositiveFloat = _LIMITS.max_scale_change
     """Refuse when the refined rig is scaled by more than this against the initial one."""
 
-    max_rotation_change_deg: float = _LIMITS.max_rotation_change_deg
+    max_rotation_change_deg: PositiveFloat = _LIMITS.max_rotation_change_deg
     """Refuse when a camera turns by more than this (the initial poses are meant to be close)."""
 
-    max_centre_change_fraction: float = _LIMITS.max_centre_change_fraction
+    max_centre_change_fraction: PositiveFloat = _LIMITS.max_centre_change_fraction
     """Refuse when a camera moves by more than this fraction of its distance to the object."""
+
+    def __post_init__(self):
+        check_config(self, PosesError, NAME)
 
 
 def _manifest_asks(ctx) -> bool:
@@ -112,29 +121,29 @@ def run(ctx, config: Config) -> dict:
     stage = ctx.stage
     shots = usdio.read_shots(stage)
     if len(shots) < 2:
-        raise StageError("poses: pose refinement needs at least two shots")
+        raise PosesError("poses: pose refinement needs at least two shots")
     settings = usdio.capture_settings(stage)
     if settings["color_space"] == "unknown":
-        raise StageError("poses: the images' colour space is 'unknown'; run the hdr stage first")
+        raise PosesError("poses: the images' colour space is 'unknown'; run the hdr stage first")
     images = []
     for shot in shots:
         if shot.image is None:
-            raise StageError(f"poses: {shot.name} has brackets but no merged image; run the hdr stage first")
+            raise PosesError(f"poses: {shot.name} has brackets but no merged image; run the hdr stage first")
         try:
             images.append(imageio.read_linear(shot.image, settings["color_space"], settings["saturation"])[0])
         except imageio.ImageError as error:
-            raise StageError(f"poses: {shot.name}: {error}") from None
+            raise PosesError(f"poses: {shot.name}: {error}") from None
     mesh = usdio.read_mesh(stage)
     cameras = [shot.camera for shot in shots]
     try:
         result = refine.refine_poses(images, cameras, mesh.vertices, mesh.faces, _options(config))
     except refine.PoseError as error:
-        raise StageError(f"poses: {error}; nothing written") from None
+        raise PosesError(f"poses: {error}; nothing written") from None
     centroid = mesh.vertices.mean(axis=0)
     distances = np.array([np.linalg.norm(camera.centre - centroid) for camera in cameras])
     problems = refine.check_refinement(result, [s.name for s in shots], distances, _limits(config))
     if problems:
-        raise StageError("poses: refinement refused, nothing written:\n  " + "\n  ".join(problems))
+        raise PosesError("poses: refinement refused, nothing written:\n  " + "\n  ".join(problems))
     for shot, world_to_camera, focal in zip(shots, result.world_to_camera, result.focal):
         _author(ctx, shot, world_to_camera, focal, config.refine_focal)
     report = {shot.name: {"rotation_change_deg": float(a), "centre_change": float(c), "observations": int(o),

@@ -24,10 +24,14 @@ def test_demo_end_to_end(tmp_path, capsys):
         assert (result["report"].parent / "report" / picture).stat().st_size > 100
     # a second run is all skips (same input, same output)
     capsys.readouterr()
+    run_demo(tmp_path, synth_config=config, materials=2)
+    out = capsys.readouterr().out
+    assert " ran " not in out and "skipped" in out
+    # `svbrdf run` with the defaults re-runs only what the demo's fit options change
     assert main(["run", str(tmp_path / "capture" / "capture.json"), "-o", str(tmp_path / "assets"),
                  "--materials", "2"]) == 0
     out = capsys.readouterr().out
-    assert " ran " not in out and "skipped" in out
+    assert "lumitexels: skipped" in " ".join(out.split()) and " fit: ran" in " ".join(out.split())
 
 
 # --------------------------------------------------------------------------- cold start (issue 19)

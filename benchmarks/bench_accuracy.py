@@ -38,10 +38,11 @@ def svbrdf(*args: str) -> tuple[float, float]:
     """Run ``svbrdf ARGS`` in a child process; (wall seconds, peak RSS of the child in GB)."""
     start = time.perf_counter()
     child = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "-q", *args], cwd=ROOT)
-    _, status, usage = os.wait4(child.pid, 0)
-    child.returncode = os.waitstatus_to_exitcode(status)
-    if child.returncode != 0:
-        raise SystemExit(f"svbrdf {' '.join(args)}: exit code {child.returncode}")
+    _, status, usage = os.wait4(child.pid, 0)  # the child's own rusage (peak RSS), not the sum
+    code = os.waitstatus_to_exitcode(status)
+    child.returncode = code  # reaped here: tell Popen so it does not wait again
+    if code != 0:
+        raise SystemExit(f"svbrdf {' '.join(args)}: exit code {code}")
     return time.perf_counter() - start, usage.ru_maxrss / 1024 ** 2
 
 
@@ -58,10 +59,8 @@ def purity(folder: Path, truth_file: Path) -> dict[str, float]:
     0.5 % of the object's size), as in ``tests/stages/test_fit.py``."""
     from scipy.spatial import cKDTree
 
-    from pipeline import usdio
+    from pipeline import usdio  # importing the package registers the USD plugins
     from pipeline.runner import ObjectFolder
-
-    import pipeline  # noqa: F401  (USD plugins)
 
     object_folder = ObjectFolder(folder)
     stage = object_folder.open_stage()

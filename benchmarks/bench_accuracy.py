@@ -71,6 +71,8 @@ def purity(folder: Path, truth_file: Path) -> dict[str, float]:
     size = float(np.linalg.norm(points.max(0) - points.min(0)))
     distance, nearest = cKDTree(points).query(np.asarray(lumi["position"]))
     near = distance < 0.005 * size
+    if not near.any():
+        raise SystemExit(f"{folder}: no lumitexel lies within 0.5 % of the object's size of a truth point")
     material = truth["material"][nearest[near]]
     cluster = np.asarray(fit["cluster"])[near]
     names = [str(n) for n in truth["material_names"]]

@@ -324,6 +324,8 @@ def _image_problem(path: Path, camera: Camera) -> str | None:
             _DECODED.add(key)
     except ImageError as error:
         return str(error)
+    except OSError as error:  # gone or unreadable since the existence check
+        return f"cannot read {path}: {error.strerror or error}"
     return None
 
 

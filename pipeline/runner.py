@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 from pxr import Sdf, Usd, UsdGeom
 
 from . import usdio
@@ -97,7 +98,8 @@ def is_execution_field(config_field: dataclasses.Field) -> bool:
 
 
 def config_to_dict(config, execution: bool = True) -> dict:
-    """A config dataclass as JSON-ready values (paths and tuples turned into str and lists).
+    """A config dataclass as JSON-ready values (paths and tuples turned into str and lists,
+    numpy scalars into Python numbers: ``np.int64(3)`` and ``3`` are the same config).
 
     ``execution=False`` leaves out the execution-only fields (:func:`execution_field`): what the
     digest and the layer's record hold, the fields that decide the result.
@@ -109,6 +111,8 @@ def config_to_dict(config, execution: bool = True) -> dict:
             return [plain(v) for v in value]
         if isinstance(value, dict):
             return {k: plain(v) for k, v in value.items()}
+        if isinstance(value, np.generic):
+            return value.item()
         return value
     return {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(config)
             if execution or not is_execution_field(f)}

@@ -12,7 +12,7 @@ from pxr import Usd, UsdValidation
 
 from pipeline.cli import main
 from pipeline.geometry.mesh import load_mesh
-from pipeline.runner import ObjectFolder
+from pipeline.runner import ObjectFolder, config_to_dict
 
 
 def _ingest(manifest, out, *extra):
@@ -151,3 +151,13 @@ def test_execution_fields_stay_out_of_the_digest_and_the_record():
 
     assert config_to_dict(Toy()) == {"size": 1, "threads": 4}
     assert config_to_dict(Toy(), execution=False) == {"size": 1}
+
+
+def test_numpy_scalars_in_a_config_are_plain_numbers_in_record_and_digest():
+    """A config built from numpy numbers (they pass validation) must be recorded as JSON and
+    digest like the same config built from Python numbers."""
+    from pipeline.brdf.materials import MaterialFitConfig
+
+    numpy_config = MaterialFitConfig(materials=np.int64(3), tau=np.float32(0.25))
+    plain_config = MaterialFitConfig(materials=3, tau=0.25)
+    assert json.dumps(config_to_dict(numpy_config)) == json.dumps(config_to_dict(plain_config))

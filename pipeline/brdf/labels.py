@@ -173,12 +173,11 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
     for round_index in range(rounds):
         unary = data_terms(params, offsets, u, v, r, intensity_weight)
         potts = potts_weight(unary[measured], smoothness)
-        new = graph_cut(unary, edges, weights, potts)
-        used, new = np.unique(new, return_inverse=True)
-        new = new.astype(np.int32)
+        cut = graph_cut(unary, edges, weights, potts)
+        changed = float(np.mean(cut != labels))  # both numbered by the rows of ``params``
+        used, labels = np.unique(cut, return_inverse=True)  # labels in use, renumbered
+        labels = labels.astype(np.int32)
         params = params[used]
-        changed = float(np.mean(new != labels))
-        labels = new
         for k in range(len(params)):
             members = ft.select_lumitexels(offsets, u, v, refit_size, seed=seed + 7 + k,
                                            candidates=np.flatnonzero(labels == k))

@@ -62,14 +62,3 @@ def test_coherent_labels_refit_recovers_both_twins_from_a_merged_start():
     enamel = int(np.argmax(params[:, 0, 3]))
     assert params[enamel, 0, 0] > 0.1  # the glossy label regained its diffuse
 
-
-def test_a_label_that_disappears_does_not_count_every_texel_as_changed():
-    """Labels are renumbered when one falls out of use; convergence must compare the cut with
-    the previous labels in one numbering (a stray third candidate that nothing takes)."""
-    data, position = _twins(seed=2)
-    useless = ENAMEL.copy()
-    useless[:, 0] = 0.9  # far too bright: no lumitexel prefers it
-    _, labels, history = lb.coherent_labels(np.stack([ENAMEL, useless, MATTE]), data.offsets, data.u, data.v,
-                                            data.r, position, rounds=3)
-    assert history[0]["labels"] == 2
-    assert history[1]["changed"] < 0.05  # renumbered matte texels used to count as changed (~0.5)

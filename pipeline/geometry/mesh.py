@@ -117,8 +117,9 @@ def _ply_vertices(data: bytes) -> tuple[int | None, np.ndarray | None]:
                     columns = [names.index(k) for k in "xyz"]
                     if any(kind is None for _, kind in props[:max(columns) + 1]):
                         return count, None
-                    rows = [line.split() for line in lines[start:start + n]]
-                    return count, np.array([[float(row[c]) for c in columns] for row in rows])
+                    # one parse of the whole vertex block (fixed-width rows: no list properties)
+                    values = np.array(b" ".join(lines[start:start + n]).split(), dtype=np.float64)
+                    return count, values.reshape(n, len(props))[:, columns]
                 start += n
         elif fmt in ("binary_little_endian", "binary_big_endian"):
             order = "<" if fmt == "binary_little_endian" else ">"

@@ -54,33 +54,11 @@ def true_material_count(capture: Path) -> int | None:
 
 
 def purity(folder: Path, truth_file: Path) -> dict[str, float]:
-    """Per true material: the fraction of its lumitexels (near a truth point) in clusters it
-    dominates. Lumitexels are matched to the truth's random surface points by distance (at most
-    0.5 % of the object's size), as in ``tests/stages/test_fit.py``."""
-    from scipy.spatial import cKDTree
+    """Per true material, the fraction of its surface in clusters it dominates
+    (:func:`pipeline.evaluate.material_purity`)."""
+    from pipeline.evaluate import material_purity
 
-    from pipeline import usdio  # importing the package registers the USD plugins
-    from pipeline.runner import ObjectFolder
-
-    object_folder = ObjectFolder(folder)
-    stage = object_folder.open_stage()
-    lumi = usdio.read_arrays(stage, usdio.pipeline_path(folder.name, "lumitexels"))
-    fit = usdio.read_arrays(stage, usdio.pipeline_path(folder.name, "fit"))
-    truth = np.load(truth_file)
-    points = truth["points"]
-    size = float(np.linalg.norm(points.max(0) - points.min(0)))
-    distance, nearest = cKDTree(points).query(np.asarray(lumi["position"]))
-    near = distance < 0.005 * size
-    if not near.any():
-        raise SystemExit(f"{folder}: no lumitexel lies within 0.5 % of the object's size of a truth point")
-    material = truth["material"][nearest[near]]
-    cluster = np.asarray(fit["cluster"])[near]
-    names = [str(n) for n in truth["material_names"]]
-    counts = np.zeros((int(cluster.max()) + 1, len(names)), np.int64)
-    np.add.at(counts, (cluster, material), 1)
-    dominant = counts.argmax(axis=1)
-    return {name: float((dominant[cluster[material == m]] == m).mean()) if (material == m).any() else float("nan")
-            for m, name in enumerate(names)}
+    return material_purity(folder, truth_file)
 
 
 def oracle_figures(capture: Path) -> tuple[float | None, str | None, float | None]:

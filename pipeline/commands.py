@@ -147,10 +147,11 @@ def _synth(args) -> int:
 #: The demo's synthetic capture (``svbrdf demo``, ``make demo``): 32 views (9 samples per
 #: lumitexel; the former 20 views of 192^2 gave 5.8 and relit at 0.203 with the defaults).
 DEMO_CAPTURE = SynthConfig(shape="blob", shots=32, heldout=8, width=160, height=160, materials=3)
-#: Fit options the demo turns on (off by default until same-coloured twins are segmented, see
-#: docs/stages.md): on this capture relighting 0.051 with them, 1.19 without (one held-out
-#: shot with a firefly at 9.3: the lobe dead in the blue channel, compensated by diffuse).
-DEMO_FIT = {"revive_dead_lobes": True, "conserve_energy": True}
+#: Fit options the demo turns on beyond the defaults: energy conservation (off by default
+#: because the shared synthetic truths exceed albedo 1, see docs/stages.md; this capture's
+#: library materials do not). Dead lobes are revived by default now (without: 1.19, one shot
+#: with a firefly at 9.3, the lobe dead in the blue channel).
+DEMO_FIT = {"conserve_energy": True}
 
 
 def run_demo(out: Path, force: bool = False, synth_config=None, materials: int | None = None) -> dict:

@@ -325,3 +325,45 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
     temporary.write_text(json.dumps(report, indent=1, allow_nan=True))
     temporary.replace(path)
     return report
+
+
+def material_purity(folder: str | Path, truth_file: str | Path) -> dict[str, float]:
+    """Per true material: the fraction of its lumitexels (near a truth point) in clusters it
+    dominates (a synthetic capture's ``truth.npz``: ``points``, ``material``, ``material_names``).
+
+    Lumitexels are matched to the truth's random surface points by distance (at most 0.5 % of
+    the object's size). A material absorbed by another's clusters scores 0.
+
+    Parameters
+    ----------
+    folder : an object folder after the fit stage; truth_file : its capture's ``truth.npz``.
+
+    Returns
+    -------
+    {material name: fraction}
+    """
+    from scipy.spatial import cKDTree
+
+    from . import usdio
+    from .runner import ObjectFolder
+
+    folder = Path(folder)
+    object_folder = ObjectFolder(folder)
+    stage = object_folder.open_stage()
+    lumi = usdio.read_arrays(stage, usdio.pipeline_path(folder.name, "lumitexels"))
+    fit = usdio.read_arrays(stage, usdio.pipeline_path(folder.name, "fit"))
+    truth = np.load(truth_file)
+    points = truth["points"]
+    size = float(np.linalg.norm(points.max(0) - points.min(0)))
+    distance, nearest = cKDTree(points).query(np.asarray(lumi["position"]))
+    near = distance < 0.005 * size
+    if not near.any():
+        raise ValueError(f"{folder}: no lumitexel lies within 0.5 % of the object's size of a truth point")
+    material = truth["material"][nearest[near]]
+    cluster = np.asarray(fit["cluster"])[near]
+    names = [str(n) for n in truth["material_names"]]
+    counts = np.zeros((int(cluster.max()) + 1, len(names)), np.int64)
+    np.add.at(counts, (cluster, material), 1)
+    dominant = counts.argmax(axis=1)
+    return {name: float((dominant[cluster[material == m]] == m).mean()) if (material == m).any() else float("nan")
+            for m, name in enumerate(names)}

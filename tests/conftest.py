@@ -18,9 +18,11 @@ TESTS = Path(__file__).resolve().parent
 SHARED = TESTS.parent.parent / "shared"
 BLOB = SHARED / "captures" / "blob"
 BALL = SHARED / "captures" / "diligent_ball"
+GOURD = SHARED / "captures" / "gourd"
+MERL_GOURD = SHARED / "captures" / "merl_gourd"
 
 #: Fixtures that need the shared captures (they skip without ``../shared``).
-SHARED_FIXTURES = frozenset({"blob_dir", "ball_dir"})
+SHARED_FIXTURES = frozenset({"blob_dir", "ball_dir", "gourd_dir", "merl_gourd_dir"})
 #: The only test modules allowed to request them: their assertions are about those captures'
 #: own figures (Mitsuba radiometry, the real DiLiGenT photographs, the reference relighting
 #: errors, the truth file format). Everything else builds a synthetic capture below.
@@ -31,6 +33,7 @@ SHARED_MODULES = frozenset({
     "test_conventions.py",         # the USD camera against the real ball's silhouette
     "test_relight.py",             # the headline relighting figures on blob and ball
     "test_synth.py",               # synth's truth.npz has the shared format
+    "test_unseen_materials.py",    # gourd and merl_gourd: materials on captures nothing was tuned on
 })
 
 #: The synthetic blob most contract tests read (3 materials, point lights): built in about a second.
@@ -87,6 +90,16 @@ def blob_dir() -> Path:
 @pytest.fixture(scope="session")
 def ball_dir() -> Path:
     return require(BALL)
+
+
+@pytest.fixture(scope="session")
+def gourd_dir() -> Path:
+    return require(GOURD)
+
+
+@pytest.fixture(scope="session")
+def merl_gourd_dir() -> Path:
+    return require(MERL_GOURD)
 
 
 @pytest.fixture(scope="session")

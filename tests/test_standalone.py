@@ -28,7 +28,7 @@ def _item(module: str, *fixtures: str):
 
 def test_misuse_names_the_tests_outside_the_allow_list(policy):
     allowed = sorted(policy.SHARED_MODULES)[0]
-    on_ball, on_blob = sorted(policy.SHARED_FIXTURES)  # by name: this module must not spell them out
+    on_ball, on_blob = sorted(policy.SHARED_FIXTURES)[:2]  # by name: this module must not spell them out
     items = [_item(allowed, on_blob, "tmp_path"),
              _item("test_runner.py", "small_capture", "tmp_path"),
              # the closure of a module fixture built on the ball counts too

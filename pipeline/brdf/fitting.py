@@ -230,6 +230,46 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
 
 
 @njit(parallel=True, cache=True, fastmath=False)
+def _free_diffuse_error_kernel(params, sel, offsets, u, v, r, mat, lo, hi, out):
+    """out[li, k]: mean of Delta^T M Delta for BRDF k with its diffuse term times the best
+    factor in [lo, hi] for lumitexel sel[li] (exact: the error is quadratic in the factor)."""
+    nk = params.shape[0]
+    for li in prange(sel.shape[0]):
+        lum = sel[li]
+        a, b = offsets[lum], offsets[lum + 1]
+        for k in range(nk):
+            aa, bb, gg, fixed = 0.0, 0.0, 0.0, 0.0
+            for s in range(a, b):
+                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]
+                dz = float(u[s, 2]) * v[s, 2]
+                uz = float(u[s, 2])
+                # diffuse part x0..x2 and the rest of the residual q0..q2 (scalars: no
+                # allocation per sample in the parallel loop)
+                x0, x1, x2 = params[k, 0, 0] * uz, params[k, 1, 0] * uz, params[k, 2, 0] * uz
+                q0 = lf.brdf_value(params[k], 0, dxy, dz) * uz - x0 - r[s, 0]
+                q1 = lf.brdf_value(params[k], 1, dxy, dz) * uz - x1 - r[s, 1]
+                q2 = lf.brdf_value(params[k], 2, dxy, dz) * uz - x2 - r[s, 2]
+                if _censored(r, s):  # one-sided, at the fitted diffuse (factor 1)
+                    d0, d1, d2 = min(x0 + q0, 0.0), min(x1 + q1, 0.0), min(x2 + q2, 0.0)
+                    fixed += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
+                              + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
+                              + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
+                    continue
+                mx0 = mat[0, 0] * x0 + mat[0, 1] * x1 + mat[0, 2] * x2
+                mx1 = mat[1, 0] * x0 + mat[1, 1] * x1 + mat[1, 2] * x2
+                mx2 = mat[2, 0] * x0 + mat[2, 1] * x1 + mat[2, 2] * x2
+                aa += x0 * mx0 + x1 * mx1 + x2 * mx2
+                bb += q0 * mx0 + q1 * mx1 + q2 * mx2  # M symmetric: x^T M q = q^T (M x)
+                gg += (q0 * (mat[0, 0] * q0 + mat[0, 1] * q1 + mat[0, 2] * q2)
+                       + q1 * (mat[1, 0] * q0 + mat[1, 1] * q1 + mat[1, 2] * q2)
+                       + q2 * (mat[2, 0] * q0 + mat[2, 1] * q1 + mat[2, 2] * q2))
+            factor = -bb / aa if aa > 0.0 else 1.0
+            factor = min(max(factor, lo), hi)
+            e = factor * factor * aa + 2.0 * factor * bb + gg + fixed
+            out[li, k] = max(e, 0.0) / (b - a) if b > a else 0.0
+
+
+@njit(parallel=True, cache=True, fastmath=False)
 def _gn_kernel(params, sel, offsets, u, v, r, mat):
     """Gauss-Newton matrix J^T M J (3P, 3P), per-lumitexel SSE gradients (n_sel, 3P), SSE, count."""
     p = params.shape[1]
@@ -412,6 +452,33 @@ def lumitexel_errors(params, offsets, u, v, r, sel=None, intensity_weight=DEFAUL
     with threads_for(sample_count(offsets, sel) * p.shape[0]):
         for a in range(0, len(sel), chunk):  # chunks bound the float32 output; kernel streams
             _lumitexel_error_kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, out[a:a + chunk])
+    return out
+
+
+def free_diffuse_errors(params, offsets, u, v, r, lo: float, hi: float, sel=None,
+                        intensity_weight=DEFAULT_INTENSITY_WEIGHT, chunk: int = 1 << 20) -> np.ndarray:
+    """:func:`lumitexel_errors` with each BRDF's diffuse term scaled by the factor in
+    ``[lo, hi]`` that fits each lumitexel best (albedo varies inside a material).
+
+    The error is quadratic in the factor, so its best value is exact from three sums per
+    lumitexel and BRDF, in one pass (a grid of factors would take one pass per factor). Censored
+    samples count one-sided at factor 1.
+
+    Returns
+    -------
+    errors : (n_sel, C) float32
+    """
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    p = np.ascontiguousarray(params, dtype=np.float64)
+    if p.ndim == 2:
+        p = p[None]
+    mat = error_matrix(intensity_weight)
+    out = np.empty((len(sel), p.shape[0]), dtype=np.float32)
+    with threads_for(sample_count(offsets, sel) * p.shape[0]):
+        for a in range(0, len(sel), chunk):
+            _free_diffuse_error_kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, float(lo), float(hi),
+                                       out[a:a + chunk])
     return out
 
 

@@ -8,14 +8,32 @@ joined to its ``k`` nearest neighbours in 3-D, which crosses UV seams)::
     E(labels) = sum_i D_i(label_i) + lambda * sum_(i,j) w_ij [label_i != label_j]     (Potts)
 
 ``D_i(c)`` is the weighted squared error (seed eq. 1) of lumitexel ``i``'s samples under
-cluster ``c``'s BRDF, with the BRDF's diffuse part scaled by the best of a few factors around 1
-(albedo varies inside a material; the lobe, which identifies the material, is kept as is).
+cluster ``c``'s BRDF, with the BRDF's diffuse part scaled by the best factor within +-41 %
+(exactly, :func:`pipeline.brdf.fitting.free_diffuse_errors`) and its lobe exponents by the best
+of a few factors (albedo and roughness vary inside a material; the lobe's presence, colour and
+peak identify it).
 Lumitexels without samples have ``D = 0`` and take their neighbours' label.
+
+**Twins and evidence.** A candidate may be the lobe-free twin of another (a matte material of
+the same colour as a glossy one). Only a sample where the glossy candidate's lobe outweighs its
+diffuse term can tell the two apart (:func:`lobe_probed`); a lumitexel with no such sample
+carries no evidence either way, and both twins get the lesser of their two data terms there
+(:func:`neutralise_twins`). Without that, the small systematic differences of a refitted
+diffuse term decide for the thousands of texels that never saw a highlight: measured on the
+shared gourd, the black twin of silver took 39 k never-lit silver texels and red matte stayed
+mixed with enamel (purity 0.38 at ``smoothness`` 8). With it, those texels follow the
+neighbours that did probe the lobe, and the Potts term alone shapes the regions between them.
 
 The energy is minimised by alpha-expansion (``gco-wrapper``, Boykov-Veksler-Zabih graph cuts:
 a well-kept implementation with guarantees no hand-written ICM has), then every label's BRDF is
 refitted on the lumitexels the labels give it (a glossy material's highlight texels and their
 neighbours that saw only its diffuse part together pin both parts), and the two steps alternate.
+The alternating rounds cut a graph of cells of ~9 neighbouring lumitexels
+(:func:`coarse_graph`, the same energy for labels constant per cell: ~10x fewer sites), and
+one cut of the full graph then places the boundaries lumitexel by lumitexel. Measured on the
+shared gourd: relighting 0.42 against 0.57 with every round on the full graph (fewer, larger
+regions and less churn between rounds); its fit stage took 104 s against 139 s (both with
+another fit running beside it on the 2 cores).
 
 ``lambda`` has no unit of its own: it is a multiple (``smoothness``) of the median over
 lumitexels of their best data term (:func:`potts_weight`), so it means the same on any capture,
@@ -26,13 +44,21 @@ from __future__ import annotations
 import numpy as np
 
 from . import fitting as ft
+from . import lafortune as lf
+from . import plausibility as pl
 
 #: Integer resolution of one Potts unit in :func:`graph_cut`.
 POTTS_UNITS = 100
 #: Data-term margins, in Potts units, beyond which a lumitexel decides its label alone.
 DECISIVE = 50.0
-#: Diffuse scale factors tried in the data term (2^(k/4), k = -2..2: +-41 %, in even log steps).
-DIFFUSE_SCALES = tuple(float(2.0 ** (k / 4.0)) for k in range(-2, 3))
+#: Range of the diffuse scale factor fitted per lumitexel in the data term (+-41 %, even in log).
+DIFFUSE_RANGE = (2.0 ** -0.5, 2.0 ** 0.5)
+#: Side of the cells of the coarse cut (:func:`coarse_graph`), in median surface-graph edges.
+CELL_EDGES = 3.0
+#: Lobe exponent factors tried in the data term (the same +-41 %): roughness varies inside a
+#: material, and a texel whose samples see its lobe's tail must not pass for a lobe-free one
+#: because its lobe is a little narrower than its cluster's.
+LOBE_WIDTH_SCALES = (2.0 ** -0.5, 1.0, 2.0 ** 0.5)
 
 
 def surface_graph(position: np.ndarray, neighbours: int = 6) -> tuple[np.ndarray, np.ndarray]:
@@ -79,18 +105,117 @@ def data_terms(params, offsets, u, v, r, intensity_weight: float = ft.DEFAULT_IN
 
     Returns
     -------
-    (L, C) float64, the least error over :data:`DIFFUSE_SCALES` of the diffuse part; 0 for
+    (L, C) float64, the least error over a diffuse factor in :data:`DIFFUSE_RANGE` and the lobe
+    widths of :data:`LOBE_WIDTH_SCALES`; 0 for
     lumitexels without samples.
     """
     params = np.asarray(params, dtype=np.float64)
     counts = np.diff(offsets).astype(np.float64)
-    best = None
-    for scale in DIFFUSE_SCALES:
-        scaled = params.copy()
-        scaled[:, :, 0] *= scale
-        mean = ft.lumitexel_errors(scaled, offsets, u, v, r, None, intensity_weight).astype(np.float64)
-        best = mean if best is None else np.minimum(best, mean)
+    best = np.full((len(counts), len(params)), np.inf)
+    lobed = np.flatnonzero(pl.lobe_peaks(params)[1] > 0)
+    for width in LOBE_WIDTH_SCALES:
+        rows = np.arange(len(params)) if width == 1.0 else lobed  # a lobe-free BRDF has no width
+        if len(rows) == 0:
+            continue
+        scaled = params[rows].copy()
+        scaled[:, :, 3::3] = np.clip(scaled[:, :, 3::3] * width, lf.N_MIN, lf.N_MAX)
+        mean = ft.free_diffuse_errors(scaled, offsets, u, v, r, *DIFFUSE_RANGE,
+                                      intensity_weight=intensity_weight).astype(np.float64)
+        best[:, rows] = np.minimum(best[:, rows], mean)
     return best * counts[:, None]
+
+
+def lobe_probed(params, offsets, u, v, chunk: int = 1 << 20) -> np.ndarray:
+    """Whether some sample of each lumitexel lies where a candidate's lobes outweigh its diffuse.
+
+    Parameters
+    ----------
+    params : (C, 3, P) float candidate BRDFs; offsets : (L+1,) int64; u, v : (S, 3) directions.
+    chunk : samples evaluated at once (bounds memory to ~16 bytes per sample of a chunk).
+
+    Returns
+    -------
+    (L, C) bool: ``probed[i, c]`` when a sample of lumitexel ``i`` has a lobe value (summed over
+    channels) of at least ``c``'s diffuse value: a sample that would show ``c``'s highlight.
+    (A lobe a little narrower than the candidate's, seen in its tail, must not pass for no lobe
+    there: :data:`LOBE_WIDTH_SCALES` in the data term sees to that. Requiring half the peak
+    instead left too few matte texels with evidence: gourd red matte purity 0.36 against 0.89.)
+    """
+    params = np.asarray(params, dtype=np.float64)
+    n_samples = len(u)
+    counts = np.diff(offsets)
+    probed = np.zeros((len(counts), len(params)), bool)
+    if n_samples == 0:
+        return probed
+    starts = np.asarray(offsets[:-1])[counts > 0]
+    for c, p in enumerate(params):
+        diffuse = float(np.maximum(p[:, 0], 0.0).sum())
+        threshold = max(diffuse, 1e-12)
+        hit = np.empty(n_samples, bool)
+        for begin in range(0, n_samples, chunk):
+            end = min(begin + chunk, n_samples)
+            lobe = lf.evaluate(p, u[begin:end], v[begin:end]).sum(axis=1) - diffuse
+            hit[begin:end] = lobe >= threshold
+        probed[counts > 0, c] = np.logical_or.reduceat(hit, starts)
+    return probed
+
+
+def pair_twins(params) -> np.ndarray:
+    """For every lobe-free candidate, the lobed candidate of the same diffuse colour, or -1.
+
+    "The same" is what :func:`data_terms` already treats as one material: every channel of
+    ``rho_d`` within the range of :data:`DIFFUSE_RANGE` (+-41 %); among several, the nearest
+    (L1 in log ``rho_d``). Re-paired after every refit: a twin whose glossy candidate fell out
+    of use is judged against the glossy one of its colour that remains, not left to win every
+    texel that carries no evidence.
+
+    Parameters
+    ----------
+    params : (C, 3, P) float.
+
+    Returns
+    -------
+    (C,) int64.
+    """
+    params = np.asarray(params, dtype=np.float64)
+    _, peak = pl.lobe_peaks(params)
+    log_rho = np.log(np.maximum(params[:, :, 0], 1e-6))  # (C, 3)
+    spread = np.log(DIFFUSE_RANGE[1])
+    twin_of = np.full(len(params), -1, np.int64)
+    lobed = np.flatnonzero(peak > 0)
+    if len(lobed) == 0:
+        return twin_of
+    for j in np.flatnonzero(peak == 0):  # a handful of labels
+        gap = np.abs(log_rho[lobed] - log_rho[j])  # (n_lobed, 3)
+        close = np.all(gap <= spread + 1e-9, axis=1)
+        if close.any():
+            twin_of[j] = lobed[close][np.argmin(gap[close].sum(axis=1))]
+    return twin_of
+
+
+def neutralise_twins(unary, probed, twin_of) -> np.ndarray:
+    """Equal data terms for twin candidates where a lumitexel's samples cannot tell them apart.
+
+    Parameters
+    ----------
+    unary : (L, C) float data terms; probed : (L, C) bool from :func:`lobe_probed`.
+    twin_of : (C,) int, for each candidate the index of the glossy candidate it is the lobe-free
+        twin of, or -1.
+
+    Returns
+    -------
+    (L, C) float64, a copy with ``D_i(twin) = D_i(glossy) = min of the two`` wherever lumitexel
+    ``i`` has no sample in the glossy candidate's lobe.
+    """
+    out = np.array(unary, dtype=np.float64)
+    for twin, glossy in enumerate(np.asarray(twin_of)):
+        if glossy < 0:
+            continue
+        blind = ~probed[:, glossy]
+        least = np.minimum(out[blind, twin], out[blind, glossy])
+        out[blind, twin] = least
+        out[blind, glossy] = least
+    return out
 
 
 def potts_weight(unary: np.ndarray, smoothness: float) -> float:
@@ -110,13 +235,51 @@ def potts_weight(unary: np.ndarray, smoothness: float) -> float:
     return float(smoothness * np.median(best)) if len(best) else 0.0
 
 
-def graph_cut(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, potts: float) -> np.ndarray:
+def coarse_graph(position: np.ndarray, edges: np.ndarray, weights: np.ndarray, cell_edges: float = CELL_EDGES):
+    """Cells of nearby lumitexels and the graph between them, for a faster cut.
+
+    Cells are the voxels of side ``cell_edges`` median edge lengths that hold lumitexels (about
+    ``cell_edges^2`` of them on a surface); two cells are joined by the summed weight of the
+    fine edges between them. For labels constant in every cell, the Potts energy of the cell
+    graph (with summed data terms) is exactly the fine graph's, so a cut of ~10x fewer sites
+    finds the regions, and one fine cut then places their boundaries texel by texel.
+
+    Parameters
+    ----------
+    position : (L, 3) float; edges : (E, 2) int, weights : (E,) float from :func:`surface_graph`.
+    cell_edges : float, cell side in median edge lengths.
+
+    Returns
+    -------
+    cell : (L,) int64 cell of each lumitexel; cell_edges_out : (E', 2) int32; cell_weights : (E',)
+        float64.
+    """
+    position = np.asarray(position, dtype=np.float64)
+    if len(edges) == 0:
+        return np.arange(len(position)), np.zeros((0, 2), np.int32), np.zeros(0)
+    length = np.median(np.linalg.norm(position[edges[:, 0]] - position[edges[:, 1]], axis=1))
+    side = max(float(length) * cell_edges, 1e-12)
+    voxel = np.floor((position - position.min(axis=0)) / side).astype(np.int64)
+    _, cell = np.unique(voxel, axis=0, return_inverse=True)
+    cell = cell.ravel()
+    a, b = cell[edges[:, 0]], cell[edges[:, 1]]
+    across = a != b
+    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)[across]
+    pairs, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    summed = np.bincount(inverse.ravel(), weights=np.asarray(weights, np.float64)[across], minlength=len(pairs))
+    return cell, pairs.astype(np.int32), summed
+
+
+def graph_cut(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, potts: float,
+              decisive: float = DECISIVE) -> np.ndarray:
     """Labels minimising ``sum D + potts * sum w [l_i != l_j]`` by alpha-expansion.
 
     Parameters
     ----------
     unary : (L, C) float data terms; edges : (E, 2) int32 (i < j); weights : (E,) float.
     potts : float, lambda of the Potts term.
+    decisive : cap of each site's terms relative to its best, in Potts units (``inf`` for
+        terms capped already, as the sums of :func:`coarse_graph` cells are).
 
     Returns
     -------
@@ -133,7 +296,7 @@ def graph_cut(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, potts: 
     # DECISIVE Potts units (no neighbourhood can overturn more: a lumitexel has ~6-12 edges of
     # weight <= 1). Neither changes the minimiser; it keeps every sum far inside int32.
     relative = np.asarray(unary, dtype=np.float64) - np.min(unary, axis=1, keepdims=True)
-    unary_int = np.round(np.minimum(relative / potts, DECISIVE) * POTTS_UNITS).astype(np.int32)
+    unary_int = np.round(np.minimum(relative / potts, decisive) * POTTS_UNITS).astype(np.int32)
     weights_int = np.maximum(np.round(np.asarray(weights, np.float64) * POTTS_UNITS), 1).astype(np.int32)
     pairwise = (1 - np.eye(n_labels)).astype(np.int32)
     return gco.cut_general_graph(np.ascontiguousarray(edges, np.int32), weights_int, unary_int, pairwise,
@@ -143,12 +306,16 @@ def graph_cut(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, potts: 
 def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0, rounds: int = 4,
                     neighbours: int = 6, refit_size: int = 20000, refit_evals: int = 40,
                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, epsilon: float = 0.005,
-                    seed: int = 0, progress=None, revive_dead_lobes: bool = False):
+                    seed: int = 0, progress=None, revive_dead_lobes: bool = False, twin_of=None):
     """Alternate graph-cut labels and per-label refits (module docstring).
 
     Parameters
     ----------
     params : (C, 3, P) float candidate BRDFs (the clustering's).
+    twin_of : (C,) int or None, for each candidate the glossy candidate it is the lobe-free twin
+        of (-1: none); their data terms are equal where no sample probes the lobe
+        (:func:`neutralise_twins`). After the first round, twins are paired again by colour
+        (:func:`pair_twins`). None: no twins.
     offsets : (L+1,) int64; u, v, r : (S, 3) samples; position : (L, 3) float.
     smoothness : float, lambda in units of the median best data term (:func:`potts_weight`).
     rounds : int, most cut / refit alternations; stops earlier when fewer than ``epsilon`` of
@@ -166,14 +333,30 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
     params = np.array(params, dtype=np.float64)
     counts = np.diff(offsets)
     measured = counts > 0
+    import scipy.sparse as sparse
+
     edges, weights = surface_graph(position, neighbours)
+    cell, cell_pairs, cell_weights = coarse_graph(position, edges, weights)
+    gather = sparse.csr_matrix((np.ones(len(cell)), (cell, np.arange(len(cell)))), shape=(int(cell.max()) + 1, len(cell)))
     labels = np.full(len(counts), -1, np.int32)
     history = []
     lobes = (params.shape[-1] - 1) // 3
-    for round_index in range(rounds):
+    twins = twin_of is not None
+
+    def unary_terms(round_index):
+        nonlocal twin_of
         unary = data_terms(params, offsets, u, v, r, intensity_weight)
-        potts = potts_weight(unary[measured], smoothness)
-        cut = graph_cut(unary, edges, weights, potts)
+        if twins:
+            twin_of = np.asarray(twin_of, np.int64) if round_index == 0 else pair_twins(params)
+        if twins and np.any(twin_of >= 0):
+            unary = neutralise_twins(unary, lobe_probed(params, offsets, u, v), twin_of)
+        return unary, potts_weight(unary[measured], smoothness)
+
+    for round_index in range(rounds):
+        unary, potts = unary_terms(round_index)
+        # the regions on the cell graph: each lumitexel's terms capped as in graph_cut, summed per cell
+        capped = np.minimum(unary - unary.min(axis=1, keepdims=True), DECISIVE * potts) if potts > 0 else unary
+        cut = graph_cut(np.asarray(gather @ capped), cell_pairs, cell_weights, potts, decisive=np.inf)[cell]
         changed = float(np.mean(cut != labels))  # both numbered by the rows of ``params``
         used, labels = np.unique(cut, return_inverse=True)  # labels in use, renumbered
         labels = labels.astype(np.int32)
@@ -190,4 +373,10 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
             progress((round_index + 1) / rounds)
         if changed < epsilon:
             break
+    if len(params) > 1:  # boundaries texel by texel: one cut of the fine graph
+        unary, potts = unary_terms(len(history))
+        used, labels = np.unique(graph_cut(unary, edges, weights, potts), return_inverse=True)
+        labels = labels.astype(np.int32)
+        params = params[used]
+        history.append({"labels": int(len(params)), "changed": None, "potts": potts, "fine": True})
     return params, labels, history

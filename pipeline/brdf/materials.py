@@ -8,12 +8,17 @@ Steps (``MaterialFit.timings`` keys)
     refit    seed 6.1 "refit on more": every cluster refitted on up to ``refit_size`` of its
              lumitexels (highlight-biased again), the extra lobe tried when ``lobes="auto"``,
              then one more eq. 5 assignment of all lumitexels
+    labels   coherent labels over the surface (:mod:`labels`, ``coherent_labels``): graph cuts
+             alternated with refits, the clusters' lobe-free twins among the candidates; kept
+             only where they predict held-out shots better than the clusters
     project  seed 7: per-cluster bases, NNLS weights for every lumitexel
     pfa      seed 7.1: bases refined on up to ``pfa_subset`` lumitexels per cluster, everything
              re-projected; a cluster keeps its refined basis only if the error over all of its
              lumitexels went down (so F-RMS <= P-RMS by construction)
     rms      1-RMS (one pass over all samples); C-, P- and F-RMS come out of the projection
              kernel (plain normal equations accumulated next to the weighted ones)
+    peaks    optional (``cap_peaks``): texels' lobe peaks held to what their cluster's samples saw
+    energy   optional (``conserve_energy``): directional albedo <= 1 everywhere
 
 Lumitexels without samples: cluster as above, weight 1 on the cluster's own BRDF (basis slot 0).
 
@@ -151,21 +156,31 @@ class MaterialFitConfig:
     """Objective evaluations of warm-started refits during clustering."""
     final_evals: NonNegativeInt = 150
     """Objective evaluations of the final per-cluster refit."""
-    revive_dead_lobes: bool = False
+    revive_dead_lobes: bool = True
     """Every warm-started fit whose start has a lobe alive in one colour channel and dead in
     another (zero value and gradient: it never comes back) also tries the live lobe in every
-    channel (:func:`fitting.shared_lobe_start`). Off by default: why, in docs/stages.md."""
-    coherent_labels: bool = False
+    channel (:func:`fitting.shared_lobe_start`). The labels need it: a label is known by its
+    lobe (docs/stages.md)."""
+    coherent_labels: bool = True
     """Relabel lumitexels by a graph cut over the surface alternated with per-label refits
     (:mod:`labels`): a texel that never saw its highlight takes the material of neighbours that
-    did. Candidates are the clustering's BRDFs and their lobe-free twins. Needs positions."""
-    label_smoothness: PositiveFloat = 1.0
-    """Potts weight of the coherent labels, in units of the median lumitexel residual."""
+    did. Candidates are the clustering's BRDFs and their lobe-free twins; the labels replace the
+    clusters only when they predict held-out shots better (``cluster_folds``,
+    ``validation_margin``). Needs positions."""
+    label_smoothness: PositiveFloat = 8.0
+    """Potts weight of the coherent labels, in units of the median lumitexel residual: a label
+    boundary costs about as much as this many typical lumitexels' misfit."""
     label_rounds: PositiveInt = 4
     """Most graph-cut / refit alternations of the coherent labels."""
     conserve_energy: bool = False
     """Scale basis BRDFs and texel weights so that no directional albedo exceeds 1
     (:mod:`plausibility`). Off by default: why, in docs/stages.md."""
+    cap_peaks: bool = False
+    """Hold every texel's BRDF peak (diffuse plus lobe peaks, summed over RGB) to twice the
+    brightest ``f_r`` among its cluster's samples (:func:`plausibility.observed_peaks`): a lobe
+    fitted to its tail alone cannot become far brighter than anything the material was seen to
+    reflect. Clusters with clipped samples are exempt. Off by default: on sparse captures the
+    brightest sample is far below the true peak (docs/stages.md)."""
 
     def __post_init__(self):
         check_config(self, FitError, "fit")
@@ -209,6 +224,12 @@ class MaterialFit:
     """Automatic |M|: the most clusters that predicted the held-out shots (the cap), or None."""
     energy_scaled_texels: float = 0.0
     """Fraction of lumitexels whose weights :func:`plausibility.conserve_energy` scaled down."""
+    labels_kept: bool | None = None
+    """Coherent labels: whether they replaced the clusters (None: not tried)."""
+    labels_heldout_gain: float | None = None
+    """Coherent labels: relative decrease of the held-out shots' error against the clusters."""
+    peak_capped_texels: float = 0.0
+    """Fraction of lumitexels whose lobes :func:`plausibility.cap_peaks` scaled down."""
     pooling_ridge: list = field(default_factory=list)
     """Surface projection: the pooling ridge each cluster's group took (leave-shots-out choice
     among ``MaterialFitConfig.surface_coarse_ridge``)."""
@@ -388,15 +409,14 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
     timings["refit"] = time.perf_counter() - t
 
-    if cfg.coherent_labels and position is not None and params.shape[0] > 0:
+    if cfg.coherent_labels and position is not None and params.shape[0] > 0 and lobes:
         t = time.perf_counter()
         report("labels", 0.0)
-        candidates = np.concatenate([params, _without_lobes(params)]) if lobes else params
-        params, cluster, _ = lb.coherent_labels(
-            candidates, offsets, u, v, r, position, cfg.label_smoothness, cfg.label_rounds,
-            refit_size=cfg.refit_size, refit_evals=cfg.refit_evals, intensity_weight=cfg.intensity_weight,
-            seed=cfg.seed, progress=lambda f: report("labels", f), revive_dead_lobes=cfg.revive_dead_lobes)
+        params, cluster, label_figures = _coherent(params, cluster, offsets, u, v, r, position, sample_shot,
+                                                   lobes, cfg, lambda f: report("labels", f))
         timings["labels"] = time.perf_counter() - t
+    else:
+        label_figures = {}
 
     mode = cfg.projection
     if mode == "auto":
@@ -427,6 +447,14 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     timings["rms"] = time.perf_counter() - t
     if fill is not None and len(fill[0]):  # unmeasured texels: the nearest measured one's BRDF
         weights[fill[0]] = weights[fill[1]]
+    peak_capped = 0.0
+    if cfg.cap_peaks and len(cluster):
+        t = time.perf_counter()
+        cap = pl.observed_peaks(offsets, u, r, cluster)
+        cap = np.pad(cap, (0, max(0, basis.shape[0] - len(cap))), constant_values=np.inf)
+        weights, peak_capped = pl.cap_peaks(basis, nbasis, weights, cluster, cap)
+        params = pl.cap_brdf_peaks(params, cap[:params.shape[0]])
+        timings["peaks"] = time.perf_counter() - t
     energy = {}
     if cfg.conserve_energy:
         t = time.perf_counter()
@@ -445,7 +473,66 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         projection="surface" if surface else "texture",
         material_group=pooling.get("group", []) if surface else [],
         pooling_ridge=pooling.get("ridge", []) if surface else [], held_out_clusters=held_out_clusters,
-        energy_scaled_texels=float(energy.get("scaled_texels", 0.0)))
+        energy_scaled_texels=float(energy.get("scaled_texels", 0.0)), peak_capped_texels=float(peak_capped),
+        labels_kept=label_figures.get("labels_kept"), labels_heldout_gain=label_figures.get("labels_heldout_gain"))
+
+
+def _coherent(params, cluster, offsets, u, v, r, position, sample_shot, lobes, cfg: MaterialFitConfig, progress):
+    """Coherent labels (:mod:`labels`) from the clusters and their lobe-free twins, kept only
+    if they predict held-out shots better than the clusters do.
+
+    With the samples' shots known (and ``cluster_folds`` > 1), the labels are found on all but
+    every ``cluster_folds``-th shot and both assignments predict those (each lumitexel in the
+    cluster that fits its kept samples best; label BRDFs as refitted on the kept shots; the
+    cluster BRDFs saw every shot, which favours them): the labels must lower the held-out
+    error by ``validation_margin`` (the rule automatic |M| follows), else the clusters stay. A
+    capture with one material and no twin (the DiLiGenT ball) so keeps its one cluster unless
+    a second material really predicts better. Every label's BRDF is then refitted on all its
+    lumitexels' samples like the clusters' (``final_evals``).
+
+    Returns
+    -------
+    params : (C', 3, P) float64; cluster : (L,) int32; figures : dict (``labels_kept``,
+        ``labels_heldout_gain``: relative held-out error decrease, None without shots).
+    """
+    candidates = np.concatenate([params, _without_lobes(params)])
+    twin_of = np.r_[np.full(len(params), -1), np.arange(len(params))]
+    split = None
+    if sample_shot is not None and cfg.cluster_folds > 1:
+        split = ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds)
+    data = split[0] if split is not None else (offsets, u, v, r)
+    label_params, labels, _ = lb.coherent_labels(
+        candidates, *data, position, cfg.label_smoothness, cfg.label_rounds, twin_of=twin_of,
+        refit_size=cfg.refit_size, refit_evals=cfg.refit_evals, intensity_weight=cfg.intensity_weight,
+        seed=cfg.seed, progress=progress, revive_dead_lobes=cfg.revive_dead_lobes)
+    gain = None
+    if split is not None:
+        held = split[1]
+        counts = np.diff(held[0]).astype(np.float64)
+        rows = np.arange(len(cluster))
+
+        def heldout_sse(brdfs, assignment):
+            return float((ft.lumitexel_errors(brdfs, *held, intensity_weight=cfg.intensity_weight)[rows, assignment]
+                          * counts).sum())
+
+        # both assignments from the kept shots only: the clusters' own assignment saw the
+        # held-out highlights (measured on twins: it then "predicts" them 5x better than labels
+        # of purity 0.99 do)
+        kept_counts = np.diff(data[0])
+        assigned = np.argmin(ft.lumitexel_errors(params, *data, intensity_weight=cfg.intensity_weight), axis=1)
+        assigned = np.where(kept_counts > 0, assigned, cluster)
+        before, after = heldout_sse(params, assigned), heldout_sse(label_params, labels)
+        gain = 1.0 - after / before if before > 0 else 0.0
+        if not gain > cfg.validation_margin:
+            return params, cluster, {"labels_kept": False, "labels_heldout_gain": gain}
+    refined = []
+    for k in range(len(label_params)):  # the final refit, as for the clusters
+        members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 301 + k,
+                                       candidates=np.flatnonzero(labels == k))
+        refined.append(ft.fit_brdf(offsets, u, v, r, members, lobes, init=label_params[k],
+                                   intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals,
+                                   revive_dead_lobes=cfg.revive_dead_lobes).params if len(members) else label_params[k])
+    return np.stack(refined), labels.astype(np.int32), {"labels_kept": True, "labels_heldout_gain": gain}
 
 
 def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, sample_shot):

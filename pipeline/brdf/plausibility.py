@@ -11,6 +11,19 @@ weights, so the albedo of every basis BRDF on a grid of incident angles
 (:func:`pipeline.brdf.lafortune.directional_albedo`) gives every texel's by a matrix product.
 A basis BRDF above 1 is scaled down (its weights scaled up by the same factor: the texels do
 not change), then every texel whose blend is above 1 has its weights scaled down.
+
+:func:`cap_peaks` bounds what energy conservation cannot: a lobe's *peak*. A lobe fitted to
+samples that all lie in its tail can trade width against height (Lafortune ``C > 1`` at a large
+``N``: ``C^N`` grows without any sample seeing it) and stay within albedo 1 while its peak is
+many times brighter than anything the material was ever seen to reflect. Measured on the shared
+gourd: a red enamel cluster peaked at 165 (f_r summed over RGB) against 34 for its brightest
+sample, a held-out render 17.7x brighter than its photograph (on the MERL gourd: 783 against
+0.73). Every texel's peak is therefore held to :data:`PEAK_SUPPORT` times the brightest
+``f_r`` observed among its cluster's samples: a new light cannot show a highlight much
+brighter than every photograph of that material did. Not tighter: a sharp highlight's core is
+rarely sampled exactly (the blob's gold peaks at 27.7, its brightest sample is 25.2; holding
+it to 25.2 costs relighting 0.078 -> 0.108). A cluster with a censored (clipped) sample is not
+held at all: its brightest values are only lower bounds (the DiLiGenT ball).
 """
 from __future__ import annotations
 
@@ -43,6 +56,117 @@ def scale_brdfs(params: np.ndarray, factor: np.ndarray) -> np.ndarray:
         root = f ** (1.0 / np.maximum(n, lf.N_MIN))
         p[..., 1 + 3 * lobe] *= root
         p[..., 2 + 3 * lobe] *= root
+    return p
+
+
+def lobe_peaks(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Diffuse value and largest lobe value of BRDFs, each summed over channels.
+
+    Parameters
+    ----------
+    params : (..., 3, P) float.
+
+    Returns
+    -------
+    diffuse : (...) float64, ``sum_c rho_d``; peak : (...) float64, ``sum_c sum_k base^N`` over
+        the lobes that are alive (base > 0, N > 0): the largest lobe value over directions (see
+        :func:`pipeline.brdf.lafortune.lobe_base`), an upper bound of it for several lobes.
+    """
+    p = np.asarray(params, dtype=np.float64)
+    diffuse = np.maximum(p[..., 0], 0.0).sum(axis=-1)
+    if lf.lobe_count(p) == 0:
+        return diffuse, np.zeros_like(diffuse)
+    base, n = lf.lobe_base(p), p[..., 3::3]
+    alive = (base > 0) & (n > 0)
+    with np.errstate(divide="ignore"):
+        log_peak = np.where(alive, n * np.log(np.where(alive, base, 1.0)), -np.inf)
+    return diffuse, np.exp(np.minimum(log_peak, 700.0)).sum(axis=(-1, -2))
+
+
+#: How far above its brightest sample a cluster's peak is supported: a lobe seen anywhere
+#: inside its half maximum has a peak at most twice that sample.
+PEAK_SUPPORT = 2.0
+
+
+def observed_peaks(offsets, u, r, cluster) -> np.ndarray:
+    """The supported peak of each cluster: :data:`PEAK_SUPPORT` times its brightest sample.
+
+    Parameters
+    ----------
+    offsets : (L+1,) int64; u : (S, 3) light directions; r : (S, 3) samples ``f_r u_z``, or
+        (S, 4) with the censoring flag (:func:`pipeline.brdf.fitting.with_censored`);
+        cluster : (L,) int.
+
+    Returns
+    -------
+    (C,) float64, C = cluster.max() + 1: ``PEAK_SUPPORT * max f_r`` (``f_r = r / u_z`` summed
+    over channels) over the cluster's samples; ``inf`` for a cluster without samples or with a
+    censored one (a clipped sample bounds nothing from above).
+    """
+    counts = np.diff(offsets)
+    sample_cluster = np.repeat(np.asarray(cluster), counts)
+    rows = int(offsets[-1])
+    f = (np.asarray(r[:rows, :3], dtype=np.float64).sum(axis=1)
+         / np.maximum(np.asarray(u[:rows, 2], np.float64), 1e-6))
+    size = int(np.max(cluster)) + 1 if len(cluster) else 0
+    out = np.zeros(size)
+    np.maximum.at(out, sample_cluster, f)
+    out = PEAK_SUPPORT * out
+    out[out <= 0] = np.inf
+    if np.shape(r)[1] > 3:
+        clipped = np.bincount(sample_cluster, weights=np.asarray(r[:rows, 3], np.float64) != 0, minlength=size)
+        out[clipped > 0] = np.inf
+    return out
+
+
+def cap_peaks(basis, basis_count, weights, cluster, cap, chunk: int = 1 << 18):
+    """Scale the lobed part of every texel whose peak exceeds its cluster's ``cap``.
+
+    A texel's BRDF is ``sum_b w_b f_b``; its largest value over directions is at most
+    ``D + P`` with ``D = sum_b w_b diffuse_b`` over lobe-free bases and ``P = sum_b w_b (peak_b
+    + diffuse_b)`` over the others (:func:`lobe_peaks`). Where ``D + P > cap`` the weights of the
+    lobed bases are scaled by ``(cap - D) / P``, so the lobe-free (diffuse) part stays as fitted.
+
+    Parameters
+    ----------
+    basis : (C, B, 3, P) float; basis_count : (C,) int; weights : (L, B) float; cluster : (L,) int.
+    cap : (C,) float, e.g. :func:`observed_peaks`.
+
+    Returns
+    -------
+    weights : (L, B) float32; scaled : float, the fraction of lumitexels scaled.
+    """
+    weights = np.array(weights, dtype=np.float32)
+    diffuse, peak = lobe_peaks(basis)  # (C, B) each
+    n_basis = basis.shape[1]
+    valid = np.arange(n_basis)[None, :] < np.asarray(basis_count)[:, None]
+    lobed = valid & (peak > 0)
+    plain = valid & ~lobed
+    cap = np.asarray(cap, dtype=np.float64)
+    scaled = 0
+    for start in range(0, len(weights), chunk):
+        rows = slice(start, start + chunk)
+        k = np.asarray(cluster[rows])
+        w = weights[rows].astype(np.float64)
+        d = (w * np.where(plain[k], diffuse[k], 0.0)).sum(axis=1)
+        p = (w * np.where(lobed[k], diffuse[k] + peak[k], 0.0)).sum(axis=1)
+        over = (d + p > cap[k]) & (p > 0)
+        factor = np.clip((cap[k][over] - d[over]) / p[over], 0.0, 1.0)
+        block = weights[rows]
+        block[np.flatnonzero(over)] *= np.where(lobed[k[over]], factor[:, None], 1.0).astype(np.float32)
+        scaled += int(over.sum())
+    return weights, scaled / max(len(weights), 1)
+
+
+def cap_brdf_peaks(params, cap) -> np.ndarray:
+    """BRDFs (C, 3, P) whose lobes are scaled (``C^N`` times a factor) so that diffuse + peak
+    <= ``cap`` (C,); the diffuse term is kept."""
+    p = np.array(params, dtype=np.float64)
+    diffuse, peak = lobe_peaks(p)
+    factor = np.where(diffuse + peak > cap, np.clip((cap - diffuse) / np.maximum(peak, 1e-300), 1e-12, 1.0), 1.0)
+    rho = p[..., 0].copy()
+    p = scale_brdfs(p, factor)
+    p[..., 0] = rho
     return p
 
 

@@ -172,3 +172,32 @@ def test_fit_on_few_samples_stays_inside_the_parameter_box(material, seed, width
     assert np.all(np.isfinite(fit.params)) and np.isfinite(fit.error)
     assert np.all(fit.params >= lf.lower_bounds(2) - 1e-9) and np.all(fit.params <= lf.upper_bounds(2) + 1e-9)
     assert np.all(lf.energy_constraint(fit.params[None])[0] <= 1e-7)
+
+
+def test_free_diffuse_errors_match_a_dense_grid_of_diffuse_factors():
+    """The closed-form best diffuse factor against a brute-force grid (numpy, per sample)."""
+    from pipeline.brdf import lafortune as lf
+    from pipeline.brdf import synthetic as sy
+
+    data = sy.make_lumitexels(3, width=10, height=10, samples=(3, 9), noise=0.01, seed=4)
+    params = sy.default_materials(3)
+    censored = np.zeros(len(data.r), bool)
+    censored[::7] = True  # one-sided; counted at factor 1
+    fast = ft.free_diffuse_errors(params, data.offsets, data.u, data.v, ft.with_censored(data.r, censored), 0.7, 1.4)
+    mat = ft.error_matrix()
+    lumitexel = np.repeat(np.arange(len(data.offsets) - 1), np.diff(data.offsets))
+    counts = np.diff(data.offsets)
+    for k, p in enumerate(params):
+        diffuse = p[:, 0][None] * data.u[:, 2:3]
+        rest = lf.radiance(p, data.u, data.v).astype(np.float64) - diffuse - data.r
+        one_sided = np.minimum(diffuse + rest, 0.0)
+        fixed = np.bincount(lumitexel, np.where(censored, np.einsum("si,ij,sj->s", one_sided, mat, one_sided), 0.0),
+                            minlength=len(counts))
+        best = np.full(len(counts), np.inf)
+        for factor in np.linspace(0.7, 1.4, 1401):
+            d = factor * diffuse + rest
+            e = np.where(censored, 0.0, np.einsum("si,ij,sj->s", d, mat, d))
+            best = np.minimum(best, np.bincount(lumitexel, e, minlength=len(counts)))
+        expected = (best + fixed) / np.maximum(counts, 1)
+        # atol: the reference's float32 radiance, not the kernel (float64 sums), sets the floor
+        assert np.allclose(fast[:, k], expected, rtol=1e-4, atol=1e-8), k

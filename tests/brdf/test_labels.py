@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from pipeline.brdf import labels as lb
 from pipeline.brdf import synthetic as sy
@@ -62,3 +63,50 @@ def test_coherent_labels_refit_recovers_both_twins_from_a_merged_start():
     enamel = int(np.argmax(params[:, 0, 3]))
     assert params[enamel, 0, 0] > 0.1  # the glossy label regained its diffuse
 
+
+
+def test_lobe_probed_marks_only_lumitexels_with_a_sample_in_the_lobe():
+    data, _ = _twins(seed=2)
+    probed = lb.lobe_probed(np.stack([ENAMEL, MATTE]), data.offsets, data.u, data.v, chunk=97)
+    # by hand: a sample probes the enamel lobe where the lobe is at least its diffuse value
+    lobe = (np.clip(-data.u[:, 0] * data.v[:, 0] - data.u[:, 1] * data.v[:, 1] + data.u[:, 2] * data.v[:, 2],
+                    0, None) ** 60.0) * 3
+    hit = lobe >= ENAMEL[:, 0].sum()
+    expected = np.array([hit[a:b].any() for a, b in zip(data.offsets[:-1], data.offsets[1:])])
+    assert np.array_equal(probed[:, 0], expected)
+    assert 0.05 < expected.mean() < 0.6  # some but not all lumitexels saw the highlight
+    assert not probed[:, 1].any()  # the matte lobe (peak 0.01) never outweighs its diffuse
+
+
+def test_neutralise_twins_equalises_only_where_the_lobe_was_not_probed():
+    unary = np.array([[1.0, 2.0], [5.0, 3.0], [4.0, 9.0]])
+    probed = np.array([[False, False], [False, False], [True, False]])
+    out = lb.neutralise_twins(unary, probed, np.array([-1, 0]))
+    assert np.array_equal(out, [[1.0, 1.0], [3.0, 3.0], [4.0, 9.0]])
+    assert np.array_equal(unary, [[1.0, 2.0], [5.0, 3.0], [4.0, 9.0]])  # a copy
+
+
+def test_coherent_labels_keep_a_glossy_region_without_highlights_glossy():
+    """A glossy patch whose texels rarely see the highlight, offered with its lobe-free twin:
+    the texels that did see it decide for the rest (without the twin link, the twin's slightly
+    better refitted diffuse takes texels that carry no evidence)."""
+    data, position = _twins(seed=3)
+    twin = ENAMEL.copy()
+    twin[:, 1:] = [0.0, 0.0, 1.0]
+    params, labels, _ = lb.coherent_labels(np.stack([ENAMEL, twin]), data.offsets, data.u, data.v, data.r,
+                                           position, rounds=3, twin_of=np.array([-1, 0]))
+    assert _purity(labels, data.material).min() >= 0.95  # 0.83 without twin_of
+
+
+def test_coarse_graph_keeps_the_potts_energy_of_labels_constant_per_cell():
+    rng = np.random.default_rng(7)
+    position = np.concatenate([rng.uniform(size=(3000, 2)), np.zeros((3000, 1))], axis=1)
+    edges, weights = lb.surface_graph(position)
+    cell, cell_edges, cell_weights = lb.coarse_graph(position, edges, weights)
+    n_cells = cell.max() + 1
+    assert 3000 / 15 < n_cells < 3000 / 3  # ~cell_edges^2 lumitexels per cell
+    cell_label = rng.integers(0, 3, size=n_cells)
+    fine = cell_label[cell]
+    fine_cut = weights[fine[edges[:, 0]] != fine[edges[:, 1]]].sum()
+    coarse_cut = cell_weights[cell_label[cell_edges[:, 0]] != cell_label[cell_edges[:, 1]]].sum()
+    assert coarse_cut == pytest.approx(fine_cut)

@@ -113,3 +113,51 @@ def test_censored_highlights_raise_the_fitted_lobe_and_leave_the_rms_uncensored(
     peak = lambda res: lf.radiance(res.cluster_params[0].astype(np.float64), d.u[censored], d.v[censored]).mean()
     assert peak(cens) > peak(naive) and peak(cens) >= 0.3
     assert np.isfinite(cens.rms_projected) and cens.rms_projected < cens.rms_single
+
+
+def _twins_with_shots(seed=0, materials=None):
+    """Same-coloured twins (red enamel and red matte, tests/brdf/test_labels.py) in patches, with
+    a shot id per sample (8 shots) so that the labels can be judged on held-out shots."""
+    from test_labels import ENAMEL, MATTE
+
+    brdfs = np.stack([ENAMEL, MATTE]) if materials is None else materials
+    d = sy.make_lumitexels(brdfs, width=60, height=60, samples=6, noise=0.01, variation=0.1,
+                           patches_per_material=2, highlight_fraction=0.05, seed=seed)
+    position = np.concatenate([d.texel * 0.01, np.zeros((len(d.texel), 1))], axis=1)
+    shot = np.random.default_rng(seed).integers(0, 8, size=len(d.u))
+    return d, position, shot
+
+
+def _material_purity(cluster, material):
+    counts = np.zeros((cluster.max() + 1, material.max() + 1), int)
+    np.add.at(counts, (cluster, material), 1)
+    dominant = counts.argmax(axis=1)
+    return np.array([(dominant[cluster[material == m]] == m).mean() for m in range(material.max() + 1)])
+
+
+def test_coherent_labels_separate_twins_and_are_kept_by_the_held_out_shots():
+    d, position, shot = _twins_with_shots(seed=5)
+    base = dict(materials=None, subset_size=2000, refit_size=3000, projection="texture", pfa_iterations=0)
+    plain = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, mt.MaterialFitConfig(**base, coherent_labels=False),
+                             position=position, sample_shot=shot)
+    coherent = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, mt.MaterialFitConfig(**base),
+                                position=position, sample_shot=shot)
+    assert plain.labels_kept is None
+    assert coherent.labels_kept is True and coherent.labels_heldout_gain > 0.02
+    assert _material_purity(coherent.cluster, d.material).min() >= 0.95
+    assert _material_purity(coherent.cluster, d.material).min() > _material_purity(plain.cluster, d.material).min()
+
+
+def test_coherent_labels_add_no_twin_to_a_single_material():
+    from test_labels import ENAMEL
+
+    d, position, shot = _twins_with_shots(seed=6, materials=ENAMEL[None])
+    cfg = mt.MaterialFitConfig(materials=None, subset_size=2000, refit_size=3000, projection="texture",
+                               pfa_iterations=0)
+    res = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, cfg, position=position, sample_shot=shot)
+    # the clustering splits the material along its albedo / exponent variation (4 clusters);
+    # the labels may regroup those, but no lumitexel may end in a lobe-free twin
+    from pipeline.brdf import plausibility as pl
+
+    _, peak = pl.lobe_peaks(res.cluster_params)
+    assert np.all(peak[np.unique(res.cluster)] > 1.0)

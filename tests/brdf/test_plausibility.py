@@ -94,3 +94,56 @@ def test_fitted_materials_conserve_energy_at_random_texels():
         albedo = [sum(w * brute_albedo(b, c) for w, b in zip(weights, basis)) for c in (1.0, 0.7, 0.3, 0.1)]
         assert np.max(albedo) <= 1.0 + 3e-3, (texel, np.max(albedo))
     assert fit.energy_scaled_texels > 0.2  # the glossy half was brighter than physics allows
+
+
+def _dense_max(params, n=200_000, seed=0):
+    """Largest f_r (summed over RGB) over random direction pairs with v at the mirror of u
+    plus some near it: an independent check of :func:`plausibility.lobe_peaks`."""
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))
+    u[:, 2] = np.abs(u[:, 2])
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = u * [-1.0, -1.0, 1.0] + rng.normal(scale=0.01, size=(n, 3)) * (np.arange(n) % 2)[:, None]
+    v[:, 2] = np.abs(v[:, 2])
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return float(lf.evaluate(np.asarray(params, np.float64), u, v).sum(axis=1).max())
+
+
+def test_lobe_peaks_bound_the_brdf_and_reach_it_at_the_mirror():
+    params = np.array([[0.15, -1.013, 1.013, 311.0], [0.025, -1.013, 1.013, 311.0], [0.019, -1.013, 1.013, 311.0]])
+    diffuse, peak = pl.lobe_peaks(params)
+    assert diffuse == pytest.approx(0.194)
+    assert peak == pytest.approx(3 * 1.013 ** 311, rel=1e-9)  # ~165: the gourd's enamel cluster
+    assert _dense_max(params) == pytest.approx(diffuse + peak, rel=1e-3)
+    lobe_free = params.copy()
+    lobe_free[:, 1:] = [0.0, 0.0, 0.0]  # how the surface projection stores a diffuse basis (N 0)
+    assert pl.lobe_peaks(lobe_free)[1] == 0.0
+
+
+def test_cap_peaks_holds_texels_to_the_cap_and_keeps_their_diffuse():
+    diffuse_r = np.array([[0.2, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]], float)
+    lobe = np.array([[0.0, -1.02, 1.02, 200.0]] * 3)  # peak 3 x 52.5
+    basis = np.stack([diffuse_r, lobe])[None]  # one cluster, B = 2
+    weights = np.array([[1.0, 1.0], [1.0, 0.01], [2.0, 0.5]], np.float32)
+    cap = np.array([40.0])
+    out, scaled = pl.cap_peaks(basis, np.array([2]), weights, np.zeros(3, int), cap)
+    assert scaled == pytest.approx(2 / 3)
+    assert np.allclose(out[:, 0], weights[:, 0])  # diffuse weights kept
+    assert np.allclose(out[1], weights[1])  # under the cap: unchanged
+    for w in out[[0, 2]]:  # the blend's largest value: its diffuse plus its lobe at the mirror
+        assert w[0] * 0.2 + w[1] * 3 * 1.02 ** 200 == pytest.approx(40.0, rel=1e-5)
+
+
+def test_observed_peaks_and_capped_cluster_brdfs():
+    offsets = np.array([0, 2, 3])
+    u = np.array([[0, 0, 1.0], [0, 0.6, 0.8], [0, 0, 0.5]])
+    r = np.array([[0.1, 0.1, 0.1], [0.8, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    assert np.allclose(pl.observed_peaks(offsets, u, r, np.array([0, 1])), [2.0, 12.0])  # twice the brightest
+    censored = np.concatenate([r, [[0.0], [1.0], [0.0]]], axis=1)
+    assert np.allclose(pl.observed_peaks(offsets, u, censored, np.array([0, 1])), [np.inf, 12.0])
+    assert np.allclose(pl.observed_peaks(offsets, u, r, np.array([0, 2])), [2.0, np.inf, 12.0])  # 1 is empty
+    params = np.array([[[0.15, -1.013, 1.013, 311.0]] * 3])
+    capped = pl.cap_brdf_peaks(params, np.array([34.0]))
+    diffuse, peak = pl.lobe_peaks(capped)
+    assert diffuse[0] == pytest.approx(0.45) and diffuse[0] + peak[0] == pytest.approx(34.0)
+    assert np.allclose(capped[..., 3], 311.0)  # the width is kept: only the height goes down

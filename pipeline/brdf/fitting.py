@@ -442,6 +442,12 @@ def lumitexel_errors(params, offsets, u, v, r, sel=None, intensity_weight=DEFAUL
     -------
     errors : (n_sel, C) float32 (0 for lumitexels without samples)
     """
+    return _per_lumitexel(_lumitexel_error_kernel, params, offsets, u, v, r, sel, intensity_weight, chunk)
+
+
+def _per_lumitexel(kernel, params, offsets, u, v, r, sel, intensity_weight, chunk, *extra):
+    """Run a per-(lumitexel, BRDF) error ``kernel(p, sel, offsets, u, v, r, mat, *extra, out)``
+    over ``sel`` in chunks (they bound the float32 output; the kernel streams the samples)."""
     sel = _sel(offsets, sel)
     u, v, r = _arrays(u, v, r)
     p = np.ascontiguousarray(params, dtype=np.float64)
@@ -450,8 +456,8 @@ def lumitexel_errors(params, offsets, u, v, r, sel=None, intensity_weight=DEFAUL
     mat = error_matrix(intensity_weight)
     out = np.empty((len(sel), p.shape[0]), dtype=np.float32)
     with threads_for(sample_count(offsets, sel) * p.shape[0]):
-        for a in range(0, len(sel), chunk):  # chunks bound the float32 output; kernel streams
-            _lumitexel_error_kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, out[a:a + chunk])
+        for a in range(0, len(sel), chunk):
+            kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, *extra, out[a:a + chunk])
     return out
 
 
@@ -468,18 +474,8 @@ def free_diffuse_errors(params, offsets, u, v, r, lo: float, hi: float, sel=None
     -------
     errors : (n_sel, C) float32
     """
-    sel = _sel(offsets, sel)
-    u, v, r = _arrays(u, v, r)
-    p = np.ascontiguousarray(params, dtype=np.float64)
-    if p.ndim == 2:
-        p = p[None]
-    mat = error_matrix(intensity_weight)
-    out = np.empty((len(sel), p.shape[0]), dtype=np.float32)
-    with threads_for(sample_count(offsets, sel) * p.shape[0]):
-        for a in range(0, len(sel), chunk):
-            _free_diffuse_error_kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, float(lo), float(hi),
-                                       out[a:a + chunk])
-    return out
+    return _per_lumitexel(_free_diffuse_error_kernel, params, offsets, u, v, r, sel, intensity_weight, chunk,
+                          float(lo), float(hi))
 
 
 def parameter_covariance(params, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT):

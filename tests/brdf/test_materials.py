@@ -129,10 +129,9 @@ def _twins_with_shots(seed=0, materials=None):
 
 
 def _material_purity(cluster, material):
-    counts = np.zeros((cluster.max() + 1, material.max() + 1), int)
-    np.add.at(counts, (cluster, material), 1)
-    dominant = counts.argmax(axis=1)
-    return np.array([(dominant[cluster[material == m]] == m).mean() for m in range(material.max() + 1)])
+    from test_labels import _purity
+
+    return _purity(cluster, material)
 
 
 def test_coherent_labels_separate_twins_and_are_kept_by_the_held_out_shots():

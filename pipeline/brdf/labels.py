@@ -139,7 +139,8 @@ def lobe_probed(params, offsets, u, v, chunk: int = 1 << 20) -> np.ndarray:
     channels) of at least ``c``'s diffuse value: a sample that would show ``c``'s highlight.
     (A lobe a little narrower than the candidate's, seen in its tail, must not pass for no lobe
     there: :data:`LOBE_WIDTH_SCALES` in the data term sees to that. Requiring half the peak
-    instead left too few matte texels with evidence: gourd red matte purity 0.36 against 0.89.)
+    instead left too few matte texels with evidence: gourd red matte purity 0.36 against 0.89,
+    measured while these labels were built, before twins were re-paired.)
     """
     params = np.asarray(params, dtype=np.float64)
     n_samples = len(u)

@@ -781,6 +781,28 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
     return BrdfFit(params=p[0], error=val / max(count, 1), samples=count, evaluations=evals + n)
 
 
+def refit_labels(offsets, u, v, r, params, labels, lobes: int, size: int, maxeval: int, seed: int = 0,
+                 intensity_weight: float = DEFAULT_INTENSITY_WEIGHT, revive_dead_lobes: bool = False) -> np.ndarray:
+    """Refit every label's BRDF on up to ``size`` of its lumitexels (highlight-biased, seed
+    ``seed + k`` for label k), starting from its current BRDF; a label without lumitexels keeps it.
+
+    Parameters
+    ----------
+    params : (C, 3, P) float; labels : (L,) int, the label of every lumitexel.
+
+    Returns
+    -------
+    (C, 3, P) float64 refitted BRDFs.
+    """
+    params = np.array(params, dtype=np.float64)
+    for k in range(len(params)):  # per label (a handful)
+        members = select_lumitexels(offsets, u, v, size, seed=seed + k, candidates=np.flatnonzero(labels == k))
+        if len(members):
+            params[k] = fit_brdf(offsets, u, v, r, members, lobes, init=params[k], intensity_weight=intensity_weight,
+                                 maxeval=maxeval, revive_dead_lobes=revive_dead_lobes).params
+    return params
+
+
 #: A channel's lobe is dead when its energy is below this fraction of the strongest channel's:
 #: far below any real colour of a highlight (gold's blue lobe is ~0.3 of its red).
 DEAD_LOBE_RATIO = 1e-6

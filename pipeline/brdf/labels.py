@@ -361,14 +361,8 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
         changed = float(np.mean(cut != labels))  # both numbered by the rows of ``params``
         used, labels = np.unique(cut, return_inverse=True)  # labels in use, renumbered
         labels = labels.astype(np.int32)
-        params = params[used]
-        for k in range(len(params)):
-            members = ft.select_lumitexels(offsets, u, v, refit_size, seed=seed + 7 + k,
-                                           candidates=np.flatnonzero(labels == k))
-            if len(members):
-                params[k] = ft.fit_brdf(offsets, u, v, r, members, lobes, init=params[k],
-                                        intensity_weight=intensity_weight, maxeval=refit_evals,
-                                        revive_dead_lobes=revive_dead_lobes).params
+        params = ft.refit_labels(offsets, u, v, r, params[used], labels, lobes, refit_size, refit_evals, seed=seed + 7,
+                                 intensity_weight=intensity_weight, revive_dead_lobes=revive_dead_lobes)
         history.append({"labels": int(len(params)), "changed": changed, "potts": potts})
         if progress is not None:
             progress((round_index + 1) / rounds)

@@ -360,6 +360,15 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     timings = {}
     auto_lobes = cfg.lobes == "auto"
     k_cluster = 1 if auto_lobes else int(cfg.lobes)
+    split_memo = []
+
+    def shot_split():
+        """(kept, held-out) samples, every ``cluster_folds``-th shot held out; built once for
+        the automatic |M| and the labels' check, or None without shots."""
+        if not split_memo:
+            usable = sample_shot is not None and cfg.cluster_folds > 1
+            split_memo.append(ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds) if usable else None)
+        return split_memo[0]
 
     t = time.perf_counter()
     report("select", 0.0)
@@ -374,7 +383,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
                              single=single, history=[])
         held_out_clusters = None
     else:
-        clus, held_out_clusters = _cluster(offsets, u, v, r, sel, k_cluster, cfg, report, sample_shot)
+        clus, held_out_clusters = _cluster(offsets, u, v, r, sel, k_cluster, cfg, report,
+                                           shot_split() if cfg.materials is None else None)
     timings["cluster"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -412,7 +422,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     if cfg.coherent_labels and position is not None and params.shape[0] > 0 and lobes:
         t = time.perf_counter()
         report("labels", 0.0)
-        params, cluster, label_figures = _coherent(params, cluster, offsets, u, v, r, position, sample_shot,
+        params, cluster, label_figures = _coherent(params, cluster, offsets, u, v, r, position, shot_split(),
                                                    lobes, cfg, lambda f: report("labels", f))
         timings["labels"] = time.perf_counter() - t
     else:
@@ -477,7 +487,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         labels_kept=label_figures.get("labels_kept"), labels_heldout_gain=label_figures.get("labels_heldout_gain"))
 
 
-def _coherent(params, cluster, offsets, u, v, r, position, sample_shot, lobes, cfg: MaterialFitConfig, progress):
+def _coherent(params, cluster, offsets, u, v, r, position, split, lobes, cfg: MaterialFitConfig, progress):
     """Coherent labels (:mod:`labels`) from the clusters and their lobe-free twins, kept only
     if they predict held-out shots better than the clusters do.
 
@@ -497,9 +507,6 @@ def _coherent(params, cluster, offsets, u, v, r, position, sample_shot, lobes, c
     """
     candidates = np.concatenate([params, _without_lobes(params)])
     twin_of = np.r_[np.full(len(params), -1), np.arange(len(params))]
-    split = None
-    if sample_shot is not None and cfg.cluster_folds > 1:
-        split = ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds)
     data = split[0] if split is not None else (offsets, u, v, r)
     label_params, labels, _ = lb.coherent_labels(
         candidates, *data, position, cfg.label_smoothness, cfg.label_rounds, twin_of=twin_of,
@@ -525,17 +532,13 @@ def _coherent(params, cluster, offsets, u, v, r, position, sample_shot, lobes, c
         gain = 1.0 - after / before if before > 0 else 0.0
         if not gain > cfg.validation_margin:
             return params, cluster, {"labels_kept": False, "labels_heldout_gain": gain}
-    refined = []
-    for k in range(len(label_params)):  # the final refit, as for the clusters
-        members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 301 + k,
-                                       candidates=np.flatnonzero(labels == k))
-        refined.append(ft.fit_brdf(offsets, u, v, r, members, lobes, init=label_params[k],
-                                   intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals,
-                                   revive_dead_lobes=cfg.revive_dead_lobes).params if len(members) else label_params[k])
-    return np.stack(refined), labels.astype(np.int32), {"labels_kept": True, "labels_heldout_gain": gain}
+    refined = ft.refit_labels(offsets, u, v, r, label_params, labels, lobes, cfg.refit_size, cfg.final_evals,
+                              seed=cfg.seed + 301, intensity_weight=cfg.intensity_weight,
+                              revive_dead_lobes=cfg.revive_dead_lobes)  # the final refit, as for the clusters
+    return refined, labels.astype(np.int32), {"labels_kept": True, "labels_heldout_gain": gain}
 
 
-def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, sample_shot):
+def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, split):
     """Splitting and reclustering; automatic |M| capped by held-out shots when they are known.
 
     With automatic |M| and the samples' shots, a first clustering on all but every
@@ -557,10 +560,8 @@ def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, sampl
             revive_dead_lobes=cfg.revive_dead_lobes)
 
     cap = None
-    if cfg.materials is None and sample_shot is not None and cfg.cluster_folds > 1:
-        parts = ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds)
-        if parts is not None:
-            cap = run(parts[0], cfg.max_clusters, validation=parts[1], weight=0.5).params.shape[0]
+    if cfg.materials is None and split is not None:
+        cap = run(split[0], cfg.max_clusters, validation=split[1], weight=0.5).params.shape[0]
     return run((offsets, u, v, r), cap or cfg.max_clusters), cap
 
 

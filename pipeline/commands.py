@@ -118,7 +118,7 @@ def _evaluate(args) -> int:
     from .evaluate import evaluate_asset
 
     result = evaluate_asset(_asset_file(args.asset), args.heldout, args.output, supersampling=args.supersampling,
-                            progress=not progress.QUIET, renders=args.renders)
+                            progress=not progress.QUIET, renders=args.renders, model=args.model)
     for shot in result["shots"]:
         print(f"{shot['shot']}: relighting error {shot['relight_error']:.4f}, PSNR {shot['psnr']:.1f} dB")
     print(f"mean relighting error {result['mean_relight_error']:.4f}  ({Path(args.output) / 'evaluate.json'})")
@@ -189,9 +189,24 @@ def _demo(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- export
+#: ``svbrdf export`` formats -> (function of pipeline.exports.packages, what it writes).
+EXPORT_FORMATS = {"mtlx": ("export_mtlx", "OUT/<name>.mtlx (OpenPBR Surface on the preview maps) + OUT/maps/"),
+                  "usdz": ("export_arkit_usdz", "OUT/<name>_arkit.usdz (ARKit: UsdPreviewSurface, 8-bit PNG)")}
+
+
+def _export(args) -> int:
+    from .exports import packages
+
+    function, _ = EXPORT_FORMATS[args.format]
+    path = getattr(packages, function)(_asset_file(args.asset), args.output)
+    print(f"wrote {path}")
+    return 0
+
+
 # --------------------------------------------------------------------------- registration
 def add_commands(commands, common) -> None:
-    """Register render, evaluate, report, synth and demo on the ``svbrdf`` parser."""
+    """Register render, evaluate, export, report, synth and demo on the ``svbrdf`` parser."""
     sub = commands.add_parser("render", help="render an asset under a camera and light (linear EXR)")
     sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
     sub.add_argument("--camera", type=Path, help="JSON file with a manifest-v1 camera object (width, height, fx, fy, cx, cy, world_to_camera)")
@@ -211,8 +226,18 @@ def add_commands(commands, common) -> None:
     sub.add_argument("--supersampling", type=int, default=2, help="k x k samples per pixel (default 2)")
     sub.add_argument("--renders", type=Path,
                      help="score another renderer's images instead (DIR/<image stem>.exr, e.g. tools/blender_check)")
+    sub.add_argument("--model", choices=("svbrdf", "preview"), default="svbrdf",
+                     help="render the full SVBRDF (default) or its UsdPreviewSurface fallback as GGX")
     common(sub)
     sub.set_defaults(handler=_evaluate)
+
+    sub = commands.add_parser("export", help="export an asset for other renderers (docs/exports.md)")
+    sub.add_argument("format", choices=sorted(EXPORT_FORMATS),
+                     help="; ".join(f"{k}: {v[1]}" for k, v in sorted(EXPORT_FORMATS.items())))
+    sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
+    sub.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    common(sub)
+    sub.set_defaults(handler=_export)
 
     sub = commands.add_parser("report", help="write OUT/<name>/report.html (figures, maps, relighting)")
     sub.add_argument("object", type=Path, help="object folder OUT/<name>")

@@ -278,7 +278,8 @@ def _finite_max(values) -> float:
 
 
 def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Path, out_dir: str | Path,
-                   supersampling: int = 2, progress: bool = True, renders: str | Path | None = None) -> dict:
+                   supersampling: int = 2, progress: bool = True, renders: str | Path | None = None,
+                   model: str = "svbrdf") -> dict:
     """Relighting error of an asset on every shot of a (held-out) manifest.
 
     Parameters
@@ -290,6 +291,8 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
     progress : show progress (a bar on a terminal, log lines otherwise).
     renders : folder of another renderer's images of the same shots (``<image stem>.exr``, e.g.
         from ``tools/blender_check``) to score instead of rendering the asset here.
+    model : "svbrdf" renders the ``LafortuneSVBRDFAPI`` material; "preview" its UsdPreviewSurface
+        fallback, as the GGX model of :mod:`pipeline.brdf.ggx` (what other renderers show).
 
     Returns
     -------
@@ -299,13 +302,15 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
     """
     from .manifest import load_manifest
     from .progress import progress as progress_bar
-    from .render.asset import load_asset
+    from .render.asset import load_asset, load_preview
     from .render.renderer import Geometry
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     capture = load_manifest(heldout_manifest_path)
-    asset = load_asset(asset_stage_path)
+    if model not in ("svbrdf", "preview"):
+        raise ValueError(f"model must be 'svbrdf' or 'preview', got {model!r}")
+    asset = load_asset(asset_stage_path) if model == "svbrdf" else load_preview(asset_stage_path)
     geometry = Geometry.from_asset(asset)
     shots = []
     with progress_bar(len(capture.shots), "evaluate", enabled=progress) as bar:
@@ -314,7 +319,7 @@ def evaluate_asset(asset_stage_path: str | Path, heldout_manifest_path: str | Pa
             bar.update()
     report = {"asset": str(Path(asset_stage_path).resolve()), "manifest": str(capture.path),
               "renders": str(Path(renders).resolve()) if renders is not None else None,
-              "supersampling": int(supersampling), "floor": FLOOR, "block": BLOCK,
+              "model": model, "supersampling": int(supersampling), "floor": FLOOR, "block": BLOCK,
               "mean_relight_error": _finite_mean(s["relight_error"] for s in shots),
               "mean_psnr": _finite_mean(s["psnr"] for s in shots),
               "worst_brightness_ratio_max": _finite_max(s["brightness_ratio_max"] for s in shots),

@@ -393,3 +393,37 @@ def preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, weight_i
     out["roughness"] = np.where(surface, lafortune_to_roughness(out["exponent"]), 1.0)
     out["ior"] = np.where(surface, f0_to_ior(out["f0"]), 1.5)
     return {key: value.astype(np.float32) for key, value in out.items()}
+
+
+def fitted_preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, weight_image: np.ndarray,
+                          surface: np.ndarray) -> dict[str, np.ndarray]:
+    """UsdPreviewSurface (metallic workflow) inputs fitted to every surface texel's BRDF.
+
+    Each texel's ``sum_b w_b f_(c,b)`` gets the GGX parameters that reproduce it best in the
+    least-squares sense of :func:`pipeline.brdf.ggx.fit_blends` (radiance error over lights and
+    views, dense around the mirror direction), instead of the closed-form mapping of
+    :func:`preview_values`.
+
+    Parameters
+    ----------
+    basis_params : (C, B, 3, P); cluster_image : (h, w) int; weight_image : (h, w, B) float;
+    surface : (h, w) bool.
+
+    Returns
+    -------
+    dict of (h, w, ...) float32 arrays: ``diffuse`` (h, w, 3) base colour, ``metallic``,
+    ``roughness``, ``ior`` and ``residual`` (the fit's relative RMS error), each (h, w); off the
+    surface: black, 0, 1, 1.5 and 0.
+    """
+    from .brdf import ggx
+
+    height, width = cluster_image.shape
+    rows, cols = np.nonzero(surface)
+    fit = ggx.fit_blends(basis_params, cluster_image[rows, cols], weight_image[rows, cols])
+    out = {"diffuse": np.zeros((height, width, 3), np.float32), "metallic": np.zeros((height, width), np.float32),
+           "roughness": np.ones((height, width), np.float32), "ior": np.full((height, width), 1.5, np.float32),
+           "residual": np.zeros((height, width), np.float32)}
+    for key, values in (("diffuse", fit.base), ("metallic", fit.metallic), ("roughness", fit.roughness),
+                        ("ior", fit.ior), ("residual", fit.residual)):
+        out[key][rows, cols] = values
+    return out

@@ -274,3 +274,20 @@ def read_shots(stage: Usd.Stage) -> list[Shot]:
                           Path(image.resolvedPath) if image and image.path else None,
                           1.0 if exposure is None else float(exposure), brackets))
     return sorted(shots, key=lambda shot: shot.index)
+
+
+def validation_errors(stage: Usd.Stage) -> list[str]:
+    """Every error of all registered ``UsdValidation`` validators on ``stage``, as strings.
+
+    The MaterialX node definitions of the OpenPBR network are registered with Sdr first
+    (:func:`pipeline.exports.openpbr.register_node_definitions`: usd-core has no usdMtlx).
+    """
+    from pxr import UsdValidation
+
+    from .exports.openpbr import register_node_definitions
+
+    register_node_definitions()
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    errors = UsdValidation.ValidationContext(validators).Validate(stage)
+    return [f"{e.GetValidator().GetMetadata().name if e.GetValidator() else ''}: {e.GetMessage()}"
+            for e in errors if e.GetType() == UsdValidation.ValidationErrorType.Error]

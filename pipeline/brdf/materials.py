@@ -62,9 +62,10 @@ class MaterialFitConfig:
     materials: PositiveInt | None = None
     """|M|, number of materials; clustering stops at 2|M| - 1 clusters. None: automatic
     (see :mod:`clustering`: a split must lower the error by ``split_margin``)."""
-    lobes: PositiveInt | Literal["auto"] = 1
-    """Lafortune lobes per BRDF, or "auto": a cluster gets a second lobe when that lowers its
-    error by more than ``lobe_margin`` (relative)."""
+    lobes: PositiveInt | Literal["auto"] = "auto"
+    """Lafortune lobes per BRDF, or "auto": a cluster gets a second lobe (a sharp and a broad
+    one, as measured metals and paints need) when that lowers its error by more than
+    ``lobe_margin`` (relative). docs/stages.md has the measurements."""
     tau: PositiveFloat = 0.5
     """Eq. 4 split scale, in units of the per-lumitexel parameter spread."""
     epsilon: Fraction = 0.01
@@ -109,7 +110,8 @@ class MaterialFitConfig:
     (0 = plain NNLS, the seed's)."""
     projection: Literal["auto", "surface", "texture"] = "auto"
     """How eq. 7 is regularised: "auto" (surface when lumitexels have fewer than
-    ``surface_below_samples`` samples on average, else texture), "surface"
+    ``surface_below_samples`` samples on average and the BRDFs have one lobe, else texture: the
+    surface bases move a BRDF's lobes together, so a sharp and a broad lobe cannot), "surface"
     (:mod:`surface_projection`: clusters of one material share a basis of diffuse channels and
     lobe widths, lobe weights pooled over the surface with a Gaussian of ``surface_sigma``, lobe
     peak fixed per cluster with ``fixed_peak``; needs surface positions) or "texture" (the
@@ -430,7 +432,10 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
 
     mode = cfg.projection
     if mode == "auto":
-        mode = "surface" if len(counts) and counts.mean() < cfg.surface_below_samples else "texture"
+        # the group bases of the surface projection hold one lobe shape per width (all lobes of
+        # a BRDF scaled together, its peak fixed): a sharp and a broad lobe need the seed's bases
+        few_samples = len(counts) and counts.mean() < cfg.surface_below_samples
+        mode = "surface" if few_samples and lobes == 1 else "texture"
     if mode not in ("surface", "texture"):
         raise ValueError(f'projection must be "auto", "surface" or "texture", got {cfg.projection!r}')
     surface = mode == "surface" and position is not None

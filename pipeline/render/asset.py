@@ -471,6 +471,17 @@ def _read_params(prim, clusters: int, bases: int, lobes: int) -> np.ndarray:
                                  arrays["exponent"].reshape(lobe_shape)).astype(np.float64)
 
 
+def _open_stage(stage_or_path):
+    """A ``Usd.Stage`` as given, or opened from a USD file path."""
+    from pxr import Usd
+
+    if isinstance(stage_or_path, Usd.Stage):
+        return stage_or_path
+    if not Path(stage_or_path).is_file():
+        raise AssetError(f"{stage_or_path}: asset file not found")
+    return Usd.Stage.Open(str(stage_or_path))
+
+
 def load_asset(stage_or_path) -> LafortuneAsset:
     """Read a Lafortune SVBRDF asset.
 
@@ -482,13 +493,7 @@ def load_asset(stage_or_path) -> LafortuneAsset:
     ------
     AssetError naming the prim, attribute or file that breaks the contract.
     """
-    from pxr import Usd
-
-    stage = stage_or_path
-    if not isinstance(stage, Usd.Stage):
-        if not Path(stage_or_path).is_file():
-            raise AssetError(f"{stage_or_path}: asset file not found")
-        stage = Usd.Stage.Open(str(stage_or_path))
+    stage = _open_stage(stage_or_path)
     material = find_material(stage)
     lobes = int(_attribute(material, "lobeCount"))
     clusters = int(_attribute(material, "clusterCount"))
@@ -508,18 +513,22 @@ def load_asset(stage_or_path) -> LafortuneAsset:
             raise AssetError(f"{path.path}: {texture.shape[2]} channels for {bases} basis weights")
         weights.append(np.ascontiguousarray(texture[..., :bases]))
 
+    return LafortuneAsset(**_bound_geometry(stage, material, uv_name),
+                          index=index, empty_index=empty, weights=weights, params=params)
+
+
+def _bound_geometry(stage, material, uv_name: str) -> dict:
+    """The meshes bound to ``material``, merged: the geometry fields of both asset readers."""
     mesh_prims = _bound_meshes(stage, material)
     parts = [_read_mesh(prim, uv_name) for prim in mesh_prims]
     offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
-    return LafortuneAsset(
-        path=_stage_name(stage),
-        vertices=np.concatenate([p[0] for p in parts]),
-        faces=np.concatenate([p[1] + o for p, o in zip(parts, offsets)]).astype(np.int32),
-        corner_normals=np.concatenate([p[2] for p in parts]),
-        corner_st=np.concatenate([p[3] for p in parts]),
-        index=index, empty_index=empty, weights=weights, params=params,
-        material_prim=str(material.GetPath()),
-        mesh_prims=tuple(str(p.GetPath()) for p in mesh_prims))
+    return dict(path=_stage_name(stage),
+                vertices=np.concatenate([p[0] for p in parts]),
+                faces=np.concatenate([p[1] + o for p, o in zip(parts, offsets)]).astype(np.int32),
+                corner_normals=np.concatenate([p[2] for p in parts]),
+                corner_st=np.concatenate([p[3] for p in parts]),
+                material_prim=str(material.GetPath()),
+                mesh_prims=tuple(str(p.GetPath()) for p in mesh_prims))
 
 
 def _corner_interpolate(corner_values: np.ndarray, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -527,3 +536,98 @@ def _corner_interpolate(corner_values: np.ndarray, face: np.ndarray, bary: np.nd
     tri = corner_values[face]
     b1, b2 = bary[:, 0:1], bary[:, 1:2]
     return (1.0 - b1 - b2) * tri[:, 0] + b1 * tri[:, 1] + b2 * tri[:, 2]
+
+
+# --------------------------------------------------------------------------- the preview fallback
+#: UsdPreviewSurface inputs the fallback renderer reads, with the spec's defaults.
+PREVIEW_INPUTS = {"diffuseColor": (0.18, 0.18, 0.18), "metallic": 0.0, "roughness": 0.5, "ior": 1.5}
+
+
+@dataclass
+class PreviewAsset:
+    """The UsdPreviewSurface fallback of an asset, read as a DCC reads it, for rendering.
+
+    Attributes
+    ----------
+    path, vertices, faces, corner_normals, corner_st : as :class:`LafortuneAsset`.
+    inputs : dict ``diffuseColor`` / ``metallic`` / ``roughness`` / ``ior`` -> a texture
+        ``(h, w, c)`` float32 (row 0 at the top, looked up bilinearly and clamped, as
+        ``UsdUVTexture`` with ``wrap clamp``) or a constant ``(c,)`` array.
+    material_prim, mesh_prims : prim paths read (for messages).
+    """
+
+    path: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    corner_normals: np.ndarray
+    corner_st: np.ndarray
+    inputs: dict
+    material_prim: str = ""
+    mesh_prims: tuple = ()
+
+    def values(self, st: np.ndarray) -> dict[str, np.ndarray]:
+        """Each input at ``st (n, 2)``: ``(n, c)`` float64."""
+        out = {}
+        for name, value in self.inputs.items():
+            if value.ndim == 3:
+                out[name] = lookup_bilinear(value, st)
+            else:
+                out[name] = np.broadcast_to(value.astype(np.float64), (len(st), value.shape[0]))
+        return out
+
+    def brdf(self, surface, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The renderer's BRDF callable: :func:`pipeline.brdf.ggx.evaluate` of the inputs."""
+        from ..brdf import ggx
+
+        values = self.values(_corner_interpolate(self.corner_st, surface.face, surface.bary))
+        base = values["diffuseColor"][:, :3]
+        return ggx.evaluate(base, values["metallic"][:, 0], ggx.ior_to_f0(values["ior"][:, 0]),
+                            values["roughness"][:, 0], u, v)
+
+
+def _preview_surface(stage, material_prim):
+    """The UsdPreviewSurface shader connected to the material's ``outputs:surface``."""
+    from pxr import UsdShade
+
+    material = UsdShade.Material(material_prim)
+    shader = material.ComputeSurfaceSource()[0] if material else None
+    if not shader or shader.GetIdAttr().Get() != "UsdPreviewSurface":
+        raise AssetError(f"{material_prim.GetPath()}: outputs:surface is not connected to a UsdPreviewSurface")
+    return shader
+
+
+def _preview_input(stage, shader, name: str, default) -> np.ndarray:
+    """One input: the texture a ``UsdUVTexture`` connected to it reads, else its value."""
+    from pxr import UsdShade
+
+    channels = {"r": slice(0, 1), "g": slice(1, 2), "b": slice(2, 3), "a": slice(3, 4), "rgb": slice(0, 3)}
+    shader_input = shader.GetInput(name)
+    if shader_input and shader_input.HasConnectedSource():
+        source, output, _ = shader_input.GetConnectedSource()
+        texture = UsdShade.Shader(source.GetPrim())
+        if texture.GetIdAttr().Get() != "UsdUVTexture":
+            raise AssetError(f"{shader.GetPath()}.inputs:{name}: connected to {texture.GetIdAttr().Get()}, "
+                             "only UsdUVTexture is read")
+        file_input = texture.GetInput("file")
+        path = _resolve(stage, texture.GetPrim(), f"{name} file", file_input.Get())
+        pixels = read_weight_texture(path)  # any float image, row 0 at the top
+        if output not in channels:
+            raise AssetError(f"{texture.GetPath()}.outputs:{output}: unsupported output")
+        return np.ascontiguousarray(pixels[..., channels[output]])
+    value = shader_input.Get() if shader_input else None
+    return np.atleast_1d(np.asarray(default if value is None else value, dtype=np.float32))
+
+
+def load_preview(stage_or_path) -> PreviewAsset:
+    """Read the UsdPreviewSurface fallback of a Lafortune asset (the same material prim).
+
+    Raises
+    ------
+    AssetError naming the prim, input or file that cannot be read.
+    """
+    stage = _open_stage(stage_or_path)
+    material = find_material(stage)
+    shader = _preview_surface(stage, material)
+    inputs = {name: _preview_input(stage, shader, name, default) for name, default in PREVIEW_INPUTS.items()}
+    uv_name = _attribute(material, "uvPrimvar", required=False) or "st"
+    return PreviewAsset(**_bound_geometry(stage, material, uv_name), inputs=inputs)

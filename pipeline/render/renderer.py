@@ -220,7 +220,9 @@ def render(asset, camera: Camera, light: Light, supersampling: int = 1, shadows:
 
     Parameters
     ----------
-    asset : a :class:`pipeline.render.asset.LafortuneAsset`, or a USD file path to load.
+    asset : a :class:`pipeline.render.asset.LafortuneAsset` (the full SVBRDF), a
+        :class:`pipeline.render.asset.PreviewAsset` (its UsdPreviewSurface fallback, as GGX), or
+        a USD file path to load (the full SVBRDF).
     camera, light : the shot's (``pipeline.manifest.Camera`` / ``Light``).
     supersampling : k x k samples per pixel.
     geometry : a prebuilt :class:`Geometry` of the asset (reuse it across shots: building the
@@ -230,9 +232,9 @@ def render(asset, camera: Camera, light: Light, supersampling: int = 1, shadows:
     -------
     Rendering: ``image (h, w, 3) float32`` linear radiance (exposure 1), ``coverage (h, w)``.
     """
-    from .asset import LafortuneAsset, load_asset
+    from .asset import LafortuneAsset, PreviewAsset, load_asset
 
-    if not isinstance(asset, LafortuneAsset):
+    if not isinstance(asset, (LafortuneAsset, PreviewAsset)):
         asset = load_asset(asset)
     geometry = geometry or Geometry.from_asset(asset)
     return render_surface(geometry, camera, light, asset.brdf, supersampling, shadows)

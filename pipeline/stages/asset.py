@@ -9,10 +9,13 @@ Inputs (upstream layers)
 Outputs
     ``maps/index.png`` (uint16, one channel, ``EMPTY_INDEX`` = 65535 on no surface),
     ``maps/weights_<c>.exr`` (one per cluster, B float channels, zero outside the cluster),
-    ``maps/preview_{diffuse,metallic,roughness,ior}.exr`` (the UsdPreviewSurface fallback), every map
-    with gutters (:mod:`pipeline.textures`); the Material with ``LafortuneSVBRDFAPI`` applied and
-    a UsdPreviewSurface network, bound to the mesh. Optional: tiled mip-mapped ``.tx`` copies,
-    and ``maps/<name>.usdz``, a self-contained package of the published look.
+    ``maps/preview_{diffuse,metallic,roughness,ior}.exr`` (the UsdPreviewSurface fallback; with
+    ``preview="fitted"`` also ``preview_residual.exr``), every map with gutters
+    (:mod:`pipeline.textures`); the Material with ``LafortuneSVBRDFAPI`` applied, a
+    UsdPreviewSurface network on ``outputs:surface`` and an OpenPBR MaterialX network on
+    ``outputs:mtlx:surface`` (:mod:`pipeline.exports.openpbr`), bound to the mesh. Optional:
+    tiled mip-mapped ``.tx`` copies, and ``maps/<name>.usdz``, a self-contained package of the
+    published look.
 
 The schema contract and the preview mapping are documented in ``docs/asset.md``.
 """
@@ -28,6 +31,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdUtils, Vt
 
 from .. import textures, usdio
+from ..exports import openpbr
 from ..brdf import lafortune
 from ..configs import NonNegativeInt, check_config
 from ..runner import StageError
@@ -40,6 +44,10 @@ SCHEMA = "LafortuneSVBRDFAPI"
 #: Fit figures (``svbrdf:figures:*`` on ``/<name>/Pipeline/Fit``) -> schema fit attributes.
 FIT_STATISTICS = {"rms_single": "rmsSingle", "rms_clusters": "rmsClusters",
                   "rms_projected": "rmsProjected", "rms_pfa": "rmsPfa"}
+
+
+#: Preview maps the UsdPreviewSurface network reads (``maps/preview_<key>.exr``).
+PREVIEW_MAPS = ("diffuse", "metallic", "roughness", "ior")
 
 
 class AssetError(StageError):
@@ -62,6 +70,12 @@ class Config:
     tiled_copies: bool = False
     """Also write tiled, mip-mapped ``.tx`` copies (OIIO ``make_texture``; the index without
     mip-maps) next to the maps, for OIIO-based renderers. The asset keeps naming the originals."""
+
+    preview: Literal["mapped", "fitted"] = "mapped"
+    """How the UsdPreviewSurface fallback is made: "mapped" (the closed-form mapping of
+    ``docs/asset.md``: lobe albedo -> F0, width -> roughness) or "fitted" (GGX parameters
+    least-squares fitted to every texel's Lafortune BRDF, ``pipeline.brdf.ggx``; also writes
+    ``preview_residual.exr``). docs/asset.md compares the two."""
 
     usdz: bool = False
     """Also write ``maps/<name>.usdz``: the published look (mesh, material, textures; no rig or
@@ -199,9 +213,12 @@ def write_maps(folder: Path, inputs: AssetInputs, config: Config) -> Maps:
         texture = textures.weight_texture(index, weight_image, surface, c, config.gutter)
         weight_paths.append(textures.write_float(folder / f"weights_{c:02d}.exr", texture))
 
-    values = textures.preview_values(inputs.basis_params, cluster_image, weight_image, surface)
+    if config.preview == "fitted":
+        values = textures.fitted_preview_values(inputs.basis_params, cluster_image, weight_image, surface)
+    else:
+        values = textures.preview_values(inputs.basis_params, cluster_image, weight_image, surface)
     preview = {}
-    for key in ("diffuse", "metallic", "roughness", "ior"):
+    for key in PREVIEW_MAPS + (("residual",) if "residual" in values else ()):
         filled_map = textures.fill_nearest(values[key], surface, gutter, config.gutter)
         preview[key] = textures.write_float(folder / f"preview_{key}.exr", filled_map, "half")
 
@@ -312,10 +329,12 @@ def author_material(stage: Usd.Stage, name: str, inputs: AssetInputs, index: str
     material = UsdShade.Material.Define(stage, path)
     material.GetPrim().SetDocumentation(
         "Spatially varying Lafortune BRDF (LafortuneSVBRDFAPI, docs/asset.md); the UsdPreviewSurface "
-        "network is an approximation for renderers without the schema.")
+        "network (outputs:surface) and the OpenPBR MaterialX network (outputs:mtlx:surface) are "
+        "approximations for renderers without the schema.")
     uv_primvar = "st"
     author_lafortune(material, inputs, index, weights, uv_primvar)
     author_preview(stage, material, preview, uv_primvar)
+    openpbr.author_usd(stage, material, preview)
     mesh = stage.GetPrimAtPath(usdio.mesh_path(name))
     if not mesh or not mesh.IsA(UsdGeom.Mesh):
         raise StageError(f"asset: no mesh at {usdio.mesh_path(name)}: run ingest first")

@@ -375,11 +375,9 @@ def test_preview_network_and_binding(strip):
 
 
 def _validation_errors(stage) -> list[str]:
-    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
-    assert len(validators) > 10
-    errors = UsdValidation.ValidationContext(validators).Validate(stage)
-    return [f"{e.GetValidator().GetMetadata().name if e.GetValidator() else '?'}: {e.GetMessage()}"
-            for e in errors if e.GetType() == UsdValidation.ValidationErrorType.Error]
+    """All registered validators' errors (the OpenPBR nodes registered with Sdr first)."""
+    assert len(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()) > 10
+    return usdio.validation_errors(stage)
 
 
 def test_published_asset_validates_and_lists_every_map(strip):
@@ -468,3 +466,21 @@ def test_lobe_albedo_is_the_normal_incidence_integral():
     f0 = 0.04
     ior = float(textures.f0_to_ior(f0))
     assert ior == pytest.approx(1.5, rel=1e-9) and ((ior - 1) / (ior + 1)) ** 2 == pytest.approx(f0)
+
+
+def test_preview_reader_sees_the_preview_maps_through_st(strip):
+    """``load_preview`` (the GGX renderer path) reads each UsdPreviewSurface input's texture at
+    the texel a point's st falls in, with the USD orientation (st (0, 0) = lower-left)."""
+    from pipeline.render.asset import load_preview
+
+    folder, truth, _ = strip
+    preview = load_preview(folder.interface)
+    stage = folder.open_stage()
+    surface = UsdShade.Material(stage.GetPrimAtPath(usdio.material_path(NAME))).ComputeSurfaceSource()[0]
+    cols, rows = truth["texel"][:, 0], truth["texel"][:, 1]
+    st = np.column_stack([(cols + 0.5) / WIDTH, 1.0 - (rows + 0.5) / HEIGHT])
+    values = preview.values(st)
+    for name in ("diffuseColor", "metallic", "roughness", "ior"):
+        texture = surface.GetInput(name).GetConnectedSources()[0][0].source
+        pixels = read_float(Path(UsdShade.Shader(texture.GetPrim()).GetInput("file").Get().resolvedPath))
+        np.testing.assert_allclose(values[name], pixels[rows, cols, :values[name].shape[1]], rtol=1e-6)

@@ -1,0 +1,1 @@
+"""Exports of the asset for downstream renderers (``svbrdf export``, ``docs/exports.md``)."""

@@ -5,7 +5,7 @@ PYTHON ?= python3
 PY      = $(VENV)/bin/python
 OUT    ?= out
 
-.PHONY: demo test venv clean blender-check
+.PHONY: demo test venv clean blender-check gltf-check
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,18 @@ $(BLENDER_VENV)/.installed:
 blender-check: $(BLENDER_VENV)/.installed $(VENV)/.installed
 	$(BLENDER_VENV)/bin/python tools/blender_check/check_asset.py $(ASSET) $(HELDOUT) --samples $(SAMPLES) --out $(OUT)/blender
 	$(VENV)/bin/svbrdf evaluate $(ASSET) $(HELDOUT) --renders $(OUT)/blender -o $(OUT)/blender/evaluation
+
+# Optional, not part of `make test`: the Khronos glTF validator on `svbrdf export gltf`
+# (tools/gltf_check/README.md; needs Node.js and npm). Default asset: the demo's.
+GLTF_ASSET ?= $(dir $(ASSET))
+
+tools/gltf_check/node_modules/.installed: tools/gltf_check/package.json
+	cd tools/gltf_check && npm install --silent --no-audit --no-fund
+	touch $@
+
+gltf-check: tools/gltf_check/node_modules/.installed $(VENV)/.installed
+	$(VENV)/bin/svbrdf export gltf $(GLTF_ASSET) -o $(OUT)/gltf
+	node tools/gltf_check/validate.mjs $(OUT)/gltf/$(notdir $(patsubst %/,%,$(GLTF_ASSET))).glb
 
 clean:
 	rm -rf $(OUT) .pytest_cache

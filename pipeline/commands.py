@@ -192,7 +192,8 @@ def _demo(args) -> int:
 # --------------------------------------------------------------------------- export
 #: ``svbrdf export`` formats -> (function of pipeline.exports.packages, what it writes).
 EXPORT_FORMATS = {"mtlx": ("export_mtlx", "OUT/<name>.mtlx (OpenPBR Surface on the preview maps) + OUT/maps/"),
-                  "usdz": ("export_arkit_usdz", "OUT/<name>_arkit.usdz (ARKit: UsdPreviewSurface, 8-bit PNG)")}
+                  "usdz": ("export_arkit_usdz", "OUT/<name>_arkit.usdz (ARKit: UsdPreviewSurface, 8-bit PNG)"),
+                  "gltf": ("export_gltf", "OUT/<name>.glb (glTF 2.0 metallic-roughness, KHR_materials_ior/specular)")}
 
 
 def _export(args) -> int:

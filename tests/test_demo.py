@@ -22,6 +22,7 @@ def test_demo_end_to_end(tmp_path, capsys):
         assert text in page, text
     for picture in ("clusters.png", "weights.png", "clusters_view.png"):
         assert (result["report"].parent / "report" / picture).stat().st_size > 100
+    _assert_texels_conserve_energy(result["asset"])
     # a second run is all skips (same input, same output)
     capsys.readouterr()
     run_demo(tmp_path, synth_config=config, materials=2)
@@ -32,6 +33,26 @@ def test_demo_end_to_end(tmp_path, capsys):
                  "--materials", "2"]) == 0
     out = capsys.readouterr().out
     assert "lumitexels: skipped" in " ".join(out.split()) and " fit: ran" in " ".join(out.split())
+
+
+def _assert_texels_conserve_energy(asset_file, samples: int = 2000):
+    """Random texels of the published asset (the demo fits with ``conserve_energy``), read as a
+    renderer reads them: directional albedo <= 1 on a grid of incident angles, every channel."""
+    import numpy as np
+
+    from pipeline.brdf import lafortune
+    from pipeline.render.asset import load_asset
+
+    asset = load_asset(asset_file)
+    rows, cols = np.nonzero(asset.index != asset.empty_index)
+    pick = np.random.default_rng(0).choice(len(rows), min(samples, len(rows)), replace=False)
+    rows, cols = rows[pick], cols[pick]
+    clusters = asset.index[rows, cols]
+    cosines = np.cos(np.radians(np.arange(0.0, 90.0, 5.0)))
+    basis_albedo = lafortune.directional_albedo(asset.params, cosines)  # (C, B, 3, T)
+    weights = np.stack([asset.weights[c][r, k] for c, r, k in zip(clusters, rows, cols)])  # (n, B)
+    albedo = np.einsum("nb,nbct->nct", weights, basis_albedo[clusters])
+    assert albedo.max() <= 1.0 + 1e-3, albedo.max()
 
 
 # --------------------------------------------------------------------------- cold start (issue 19)

@@ -3,9 +3,10 @@ twins that differ only in gloss) and merl_gourd (measured BRDFs no Lafortune lob
 end to end at reduced texture density with the defaults (automatic |M|).
 
 Asserted here: every true material keeps its own clusters (purity, from ``truth.npz``) and no
-held-out render shows light its photograph does not (both brightness ratios; still failing on
-merl_gourd, recorded as a strict xfail). The relighting errors are printed (``-s``); the
-figures at full density belong to ``benchmarks/bench_accuracy.py``.
+held-out render shows light its photograph does not (both brightness ratios). The relighting
+errors are printed (``-s``); the figures at full density belong to
+``benchmarks/bench_accuracy.py`` (where merl_gourd still merges its phenolic into the fabric and
+one shot's p99.9 ratio is 1.92).
 """
 from __future__ import annotations
 
@@ -67,15 +68,15 @@ def test_gourd_shows_no_light_its_photographs_do_not(gourd_run):
 
 
 def test_merl_gourd_keeps_every_measured_material(merl_gourd_run):
-    _, purity = merl_gourd_run  # measured: 7 clusters, 0.955 0.974 0.985 0.991
+    _, purity = merl_gourd_run  # measured: 7 clusters, 0.971 0.973 0.986 0.990
     for material in ("brass", "specular-red-phenolic", "red-fabric2", "white-marble"):
         assert purity[material] >= 0.90, (material, purity)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13 open: merl_gourd's brass and marble fit as diffuse plus a "
-                   "lobe at N ~ 10 000 that held-out near-normal highlights show several times too bright "
-                   "(measured at this density: max x1.80, p99.9 x7.95)")
 def test_merl_gourd_shows_no_light_its_photographs_do_not(merl_gourd_run):
+    """Measured at this density: max x1.09, p99.9 x1.06 (x1.80 / x7.95 with one lobe: the brass
+    and marble fitted as diffuse plus a lobe at N ~ 10 000; the default second lobe carries
+    their broad shoulder)."""
     result, _ = merl_gourd_run
     assert result["worst_brightness_ratio_max"] <= BRIGHTNESS_BOUND
     assert result["worst_brightness_ratio_p999"] <= BRIGHTNESS_BOUND

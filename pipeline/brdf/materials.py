@@ -19,6 +19,10 @@ Steps (``MaterialFit.timings`` keys)
              kernel (plain normal equations accumulated next to the weighted ones)
     peaks    optional (``cap_peaks``): texels' lobe peaks held to what their cluster's samples saw
     energy   optional (``conserve_energy``): directional albedo <= 1 everywhere
+    project_rejected  a surface projection computed and then rejected by its safeguard (the
+             texture projection that replaced it is ``project``)
+    other    what no step owns (arrays, the unmeasured texels' neighbours, packing the result)
+    total    wall time of the whole call: the steps and ``other`` add up to it
 
 Lumitexels without samples: cluster as above, weight 1 on the cluster's own BRDF (basis slot 0).
 
@@ -354,6 +358,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     cfg = config
     report = progress or (lambda step, frac: None)
     offsets = ft._offsets(offsets)
+    start = time.perf_counter()
     u, v, r = ft._arrays(u, v, ft.with_censored(r, censored))
     n_lum = len(offsets) - 1
     counts = np.diff(offsets)
@@ -451,6 +456,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         # against 0.174 for the cluster BRDFs alone.
         judged = pooling.get("heldout_rms", rms_proj)
         surface = not judged > 5.0 * rms_clusters
+        if not surface:
+            timings["project_rejected"] = timings.pop("project")
     if not surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_in_texture(
             params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings)
@@ -476,8 +483,9 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         basis, weights, energy = pl.conserve_energy(basis, nbasis, weights, cluster)
         params = pl.scale_brdfs(params, 1.0 / np.maximum(pl.max_albedo(params), 1.0))
         timings["energy"] = time.perf_counter() - t
-    timings["total"] = sum(timings.values())
     report("done", 1.0)
+    timings["total"] = time.perf_counter() - start
+    timings["other"] = max(timings["total"] - sum(v for k, v in timings.items() if k != "total"), 0.0)
     return MaterialFit(
         cluster=cluster, basis_params=basis.astype(np.float32), weights=weights,
         basis_count=nbasis.astype(np.int32), cluster_params=params.astype(np.float32),

@@ -9,8 +9,8 @@ ARKit USDZ (``UsdUtils.CreateNewARKitUsdzPackage``)
     mesh and the UsdPreviewSurface network; it drops the ``LafortuneSVBRDFAPI`` attributes (their
     textures are EXR and no AR viewer reads them), the OpenPBR nodes, the rig and the pipeline
     scope. The maps become 8-bit PNGs: the base colour sRGB-encoded (``sourceColorSpace =
-    "sRGB"``), metallic and roughness raw, the ior as ``(ior - 1) / (IOR_RANGE - 1)`` with the
-    UsdUVTexture's ``scale`` and ``bias`` undoing it (8 bits: ior steps of ~0.07).
+    "sRGB"``), metallic and roughness raw, the ior as ``(ior - 1) / (ior_max - 1)`` with the
+    UsdUVTexture's ``scale`` and ``bias`` undoing it (``ior_max`` the asset's largest ior).
 """
 from __future__ import annotations
 
@@ -24,8 +24,6 @@ from .. import usdio
 from ..imageio import WORKING_SPACE, convert_colour, write_image
 from . import openpbr
 
-#: Largest ior the 8-bit ior map carries (F0 0.9, the fallback's ceiling).
-IOR_RANGE = 18.9
 #: UsdPreviewSurface input -> preview map key.
 PREVIEW_KEYS = {"diffuseColor": "diffuse", "metallic": "metallic", "roughness": "roughness", "ior": "ior"}
 
@@ -137,9 +135,10 @@ def _png_maps(published, name: str, folder: Path) -> None:
         if key == "diffuse":
             pixels = np.clip(convert_colour(pixels[..., :3], WORKING_SPACE, "srgb_tx"), 0.0, 1.0)
             texture.GetInput("sourceColorSpace").Set("sRGB")
-        elif key == "ior":
-            pixels = np.clip((pixels[..., :1] - 1.0) / (IOR_RANGE - 1.0), 0.0, 1.0)
-            texture.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(IOR_RANGE - 1.0, 1, 1, 1))
+        elif key == "ior":  # 8 bits over the asset's own range of ior
+            span = max(float(pixels[..., 0].max()) - 1.0, 1e-3)
+            pixels = np.clip((pixels[..., :1] - 1.0) / span, 0.0, 1.0)
+            texture.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(span, 1, 1, 1))
             texture.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(1.0, 0, 0, 0))
         else:
             pixels = np.clip(pixels[..., :1], 0.0, 1.0)
@@ -176,3 +175,10 @@ def export_arkit_usdz(asset_file: str | Path, out_dir: str | Path) -> Path:
             raise ExportError(f"{package}: UsdUtils could not write an ARKit package")
         temporary.replace(package)
     return pin_zip_dates(package)
+
+
+def export_gltf(asset_file: str | Path, out_dir: str | Path) -> Path:
+    """``OUT/<name>.glb``: see :mod:`pipeline.exports.gltf`."""
+    from .gltf import export_gltf as write
+
+    return write(asset_file, out_dir)

@@ -45,8 +45,21 @@ class AssetError(ValueError):
     """An asset that does not follow the schema contract (names the prim / attribute / file)."""
 
 
-@dataclass
-class LafortuneAsset:
+@dataclass(kw_only=True)
+class AssetGeometry:
+    """The meshes bound to an asset's material, merged (world space); see the subclasses."""
+
+    path: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    corner_normals: np.ndarray
+    corner_st: np.ndarray
+    material_prim: str = ""
+    mesh_prims: tuple = ()
+
+
+@dataclass(kw_only=True)
+class LafortuneAsset(AssetGeometry):
     """A Lafortune SVBRDF asset as arrays (world space).
 
     Attributes
@@ -63,17 +76,10 @@ class LafortuneAsset:
     material_prim, mesh_prims : prim paths read (for messages).
     """
 
-    path: str
-    vertices: np.ndarray
-    faces: np.ndarray
-    corner_normals: np.ndarray
-    corner_st: np.ndarray
     index: np.ndarray
     empty_index: int
     weights: list
     params: np.ndarray
-    material_prim: str = ""
-    mesh_prims: tuple = ()
 
     @property
     def cluster_count(self) -> int:
@@ -543,8 +549,8 @@ def _corner_interpolate(corner_values: np.ndarray, face: np.ndarray, bary: np.nd
 PREVIEW_INPUTS = {"diffuseColor": (0.18, 0.18, 0.18), "metallic": 0.0, "roughness": 0.5, "ior": 1.5}
 
 
-@dataclass
-class PreviewAsset:
+@dataclass(kw_only=True)
+class PreviewAsset(AssetGeometry):
     """The UsdPreviewSurface fallback of an asset, read as a DCC reads it, for rendering.
 
     Attributes
@@ -556,14 +562,7 @@ class PreviewAsset:
     material_prim, mesh_prims : prim paths read (for messages).
     """
 
-    path: str
-    vertices: np.ndarray
-    faces: np.ndarray
-    corner_normals: np.ndarray
-    corner_st: np.ndarray
     inputs: dict
-    material_prim: str = ""
-    mesh_prims: tuple = ()
 
     def values(self, st: np.ndarray) -> dict[str, np.ndarray]:
         """Each input at ``st (n, 2)``: ``(n, c)`` float64."""

@@ -75,6 +75,20 @@ def test_auto_lobes_and_tiny_input():
     assert res.rms_projected <= res.rms_clusters * 1.001
 
 
+def test_timings_account_for_the_whole_fit():
+    """Steps plus ``other`` add up to the wall time of the call (nothing hides, issue 19)."""
+    import time
+
+    d = sy.make_lumitexels(1, width=10, height=10, seed=7)
+    start = time.perf_counter()
+    res = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, mt.MaterialFitConfig(subset_size=100, pfa_iterations=5))
+    wall = time.perf_counter() - start
+    steps = {k: v for k, v in res.timings.items() if k != "total"}
+    assert "other" in steps and all(v >= 0 for v in steps.values())
+    assert sum(steps.values()) == pytest.approx(res.timings["total"], rel=1e-9, abs=1e-9)
+    assert res.timings["total"] <= wall and res.timings["total"] >= 0.9 * wall
+
+
 def test_automatic_material_count(data):
     cfg = mt.MaterialFitConfig(materials=None, subset_size=2000, refit_size=3000, pfa_iterations=0)
     res = mt.fit_materials(data.offsets, data.u, data.v, data.r, data.texel, cfg)

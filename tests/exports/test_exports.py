@@ -98,7 +98,9 @@ def test_arkit_usdz_holds_only_png_and_the_preview_network(demo, tmp_path):
     ior_texture = UsdShade.Shader(surface.GetInput("ior").GetConnectedSources()[0][0].source.GetPrim())
     scale, bias = ior_texture.GetInput("scale").Get()[0], ior_texture.GetInput("bias").Get()[0]
     decoded = _pixels(tmp_path / "unzipped" / "preview_ior.png")[..., 0] * scale + bias
-    np.testing.assert_allclose(decoded, np.clip(_pixels(source["ior"])[..., 0], 1, packages.IOR_RANGE), atol=0.04)
+    ior = _pixels(source["ior"])[..., 0]
+    assert bias == 1.0 and scale == pytest.approx(ior.max() - 1.0, rel=1e-3)
+    np.testing.assert_allclose(decoded, ior, atol=0.51 * scale / 255)  # half an 8-bit step
 
 
 def test_fitted_fallback_writes_its_residual_and_renders_as_ggx(demo, tmp_path):
@@ -114,3 +116,46 @@ def test_fitted_fallback_writes_its_residual_and_renders_as_ggx(demo, tmp_path):
                  "--model", "preview"]) == 0
     report = json.loads((tmp_path / "ggx" / "evaluate.json").read_text())
     assert report["model"] == "preview" and report["mean_relight_error"] < 1.0
+
+
+def test_gltf_carries_the_fallback_with_its_extensions(demo, tmp_path):
+    """The .glb reads back with pygltflib: mesh in glTF's frame (+Y up), uv flipped to glTF's
+    upper-left origin, the three PNG textures and both material extensions."""
+    import pygltflib
+
+    from pipeline.exports import gltf as gltf_export
+    from pipeline.render.asset import load_preview
+
+    asset, _ = demo
+    assert main(["export", "gltf", str(asset), "-o", str(tmp_path)]) == 0
+    document = pygltflib.GLTF2().load(str(next(tmp_path.glob("*.glb"))))
+    assert set(document.extensionsUsed) == set(gltf_export.EXTENSIONS)
+    material = document.materials[0]
+    specular = material.extensions["KHR_materials_specular"]
+    assert material.extensions["KHR_materials_ior"]["ior"] == 1.5 and specular["specularColorFactor"][0] > 0
+    assert len(document.images) == 3 and all(i.mimeType == "image/png" for i in document.images)
+    blob = document.binary_blob()
+
+    def accessor(index, dtype, width):
+        acc = document.accessors[index]
+        view = document.bufferViews[acc.bufferView]
+        data = np.frombuffer(blob, dtype, acc.count * width, view.byteOffset + (acc.byteOffset or 0))
+        return data.reshape(acc.count, width) if width > 1 else data
+
+    primitive = document.meshes[0].primitives[0]
+    positions = accessor(primitive.attributes.POSITION, np.float32, 3)
+    uvs = accessor(primitive.attributes.TEXCOORD_0, np.float32, 2)
+    faces = accessor(primitive.indices, np.uint32, 1).reshape(-1, 3)
+    preview = load_preview(str(asset))
+    assert len(faces) == len(preview.faces)
+    # the first corner of every triangle: Z-up (x, y, z) -> glTF (x, z, -y); st -> (s, 1 - t)
+    np.testing.assert_allclose(positions[faces[:, 0]], preview.vertices[preview.faces[:, 0]][:, [0, 2, 1]] * [1, 1, -1],
+                               atol=1e-6)
+    np.testing.assert_allclose(uvs[faces[:, 0]], preview.corner_st[:, 0] * [1, -1] + [0, 1], atol=1e-6)
+    # the F0 a glTF viewer computes, 0.04 x factor x decoded specular colour, is the asset's
+    png = blob[document.bufferViews[document.images[2].bufferView].byteOffset:][:document.bufferViews[document.images[2].bufferView].byteLength]
+    (tmp_path / "specular.png").write_bytes(png)
+    encoded = _pixels(tmp_path / "specular.png")[..., 0]
+    decoded = convert_colour(np.repeat(encoded[..., None], 3, -1), "srgb_tx", "lin_rec709")[..., 0]
+    f0 = ((preview.inputs["ior"][..., 0] - 1) / (preview.inputs["ior"][..., 0] + 1)) ** 2
+    np.testing.assert_allclose(0.04 * specular["specularColorFactor"][0] * decoded, f0, rtol=0.05, atol=2e-3)

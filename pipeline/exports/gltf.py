@@ -99,6 +99,27 @@ def material_images(preview) -> tuple[dict[str, np.ndarray], float]:
     return {"baseColor": base, "metallicRoughness": metallic_roughness, "specularColor": specular}, factor
 
 
+def _add_view(gl, blob: bytearray, views: list, data: bytes, target: int | None = None) -> int:
+    """Append ``data`` to the binary buffer (4-byte aligned) as a new buffer view; its index."""
+    while len(blob) % 4:
+        blob.append(0)
+    views.append(gl.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target))
+    blob.extend(data)
+    return len(views) - 1
+
+
+def _geometry_buffers(gl, positions, normals, uvs, indices):
+    """The buffer, its views and the accessors 0-3 (POSITION, NORMAL, TEXCOORD_0, indices)."""
+    blob, views, accessors = bytearray(), [], []
+    for array, kind in ((positions, gl.VEC3), (normals, gl.VEC3), (uvs, gl.VEC2)):
+        view = _add_view(gl, blob, views, array.tobytes(), gl.ARRAY_BUFFER)
+        bounds = {"min": array.min(axis=0).tolist(), "max": array.max(axis=0).tolist()} if array is positions else {}
+        accessors.append(gl.Accessor(bufferView=view, componentType=gl.FLOAT, count=len(array), type=kind, **bounds))
+    view = _add_view(gl, blob, views, indices.tobytes(), gl.ELEMENT_ARRAY_BUFFER)
+    accessors.append(gl.Accessor(bufferView=view, componentType=gl.UNSIGNED_INT, count=len(indices), type=gl.SCALAR))
+    return blob, views, accessors
+
+
 def export_gltf(asset_file: str | Path, out_dir: str | Path) -> Path:
     """Write ``OUT/<name>.glb`` (see the module).
 
@@ -111,37 +132,19 @@ def export_gltf(asset_file: str | Path, out_dir: str | Path) -> Path:
 
     from .. import usdio
     from ..render.asset import load_preview
-    from .packages import _open
+    from .packages import open_asset
 
-    stage = _open(asset_file)
+    stage = open_asset(asset_file)
     name = usdio.asset_name(stage)
     preview = load_preview(stage)
     positions, normals, uvs, indices = mesh_arrays(preview, UsdGeom.GetStageMetersPerUnit(stage),
                                                    UsdGeom.GetStageUpAxis(stage))
     images, specular_factor = material_images(preview)
 
-    blob = bytearray()
-    views = []
-
-    def add_view(data: bytes, target: int | None = None) -> int:
-        while len(blob) % 4:
-            blob.append(0)
-        views.append(gl.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target))
-        blob.extend(data)
-        return len(views) - 1
-
-    accessors = []
-    for array, kind in ((positions, gl.VEC3), (normals, gl.VEC3), (uvs, gl.VEC2)):
-        view = add_view(array.tobytes(), gl.ARRAY_BUFFER)
-        accessors.append(gl.Accessor(bufferView=view, componentType=gl.FLOAT, count=len(array), type=kind,
-                                     min=array.min(axis=0).tolist() if kind == gl.VEC3 and array is positions else None,
-                                     max=array.max(axis=0).tolist() if kind == gl.VEC3 and array is positions else None))
-    index_view = add_view(indices.tobytes(), gl.ELEMENT_ARRAY_BUFFER)
-    accessors.append(gl.Accessor(bufferView=index_view, componentType=gl.UNSIGNED_INT, count=len(indices),
-                                 type=gl.SCALAR))
+    blob, views, accessors = _geometry_buffers(gl, positions, normals, uvs, indices)
     image_list, textures = [], {}
     for key, pixels in images.items():
-        image_list.append(gl.Image(bufferView=add_view(_png(pixels)), mimeType="image/png", name=key))
+        image_list.append(gl.Image(bufferView=_add_view(gl, blob, views, _png(pixels)), mimeType="image/png", name=key))
         textures[key] = len(image_list) - 1
 
     material = gl.Material(

@@ -23,7 +23,7 @@ already linear).
 usd-core has no usdMtlx plugin, so the USD prims are authored by their node definition ids
 (``info:id``); :func:`network` is the one description both writers follow, and
 :func:`mtlx_document` builds the MaterialX document that ``MaterialX`` itself validates and
-generates GLSL, OSL and MDL from (``tests/exports/test_openpbr.py``).
+generates GLSL, OSL and MDL from (``tests/exports/test_exports.py``).
 """
 from __future__ import annotations
 

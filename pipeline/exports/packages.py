@@ -32,7 +32,8 @@ class ExportError(ValueError):
     """An asset that cannot be exported (names the file and what is missing)."""
 
 
-def _open(asset_file: str | Path):
+def open_asset(asset_file: str | Path):
+    """The asset's USD file as a ``Usd.Stage`` (an :class:`ExportError` naming the file if not)."""
     from pxr import Usd
 
     asset_file = Path(asset_file)
@@ -72,7 +73,7 @@ def export_mtlx(asset_file: str | Path, out_dir: str | Path) -> Path:
     -------
     The ``.mtlx`` path (validated by MaterialX before it is written).
     """
-    stage = _open(asset_file)
+    stage = open_asset(asset_file)
     name = usdio.asset_name(stage)
     out_dir = Path(out_dir)
     (out_dir / "maps").mkdir(parents=True, exist_ok=True)
@@ -158,7 +159,7 @@ def export_arkit_usdz(asset_file: str | Path, out_dir: str | Path) -> Path:
 
     from ..stages.asset import pin_zip_dates
 
-    stage = _open(asset_file)
+    stage = open_asset(asset_file)
     name = usdio.asset_name(stage)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

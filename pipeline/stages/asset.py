@@ -71,11 +71,12 @@ class Config:
     """Also write tiled, mip-mapped ``.tx`` copies (OIIO ``make_texture``; the index without
     mip-maps) next to the maps, for OIIO-based renderers. The asset keeps naming the originals."""
 
-    preview: Literal["mapped", "fitted"] = "mapped"
-    """How the UsdPreviewSurface fallback is made: "mapped" (the closed-form mapping of
-    ``docs/asset.md``: lobe albedo -> F0, width -> roughness) or "fitted" (GGX parameters
+    preview: Literal["fitted", "mapped"] = "fitted"
+    """How the UsdPreviewSurface / OpenPBR fallback is made: "fitted" (GGX parameters
     least-squares fitted to every texel's Lafortune BRDF, ``pipeline.brdf.ggx``; also writes
-    ``preview_residual.exr``). docs/asset.md compares the two."""
+    ``preview_residual.exr``, the fit's relative error per texel) or "mapped" (the closed-form
+    mapping of ``docs/asset.md``: lobe albedo -> F0, width -> roughness). docs/asset.md compares
+    the two."""
 
     usdz: bool = False
     """Also write ``maps/<name>.usdz``: the published look (mesh, material, textures; no rig or

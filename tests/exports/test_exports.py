@@ -104,18 +104,25 @@ def test_arkit_usdz_holds_only_png_and_the_preview_network(demo, tmp_path):
 
 
 def test_fitted_fallback_writes_its_residual_and_renders_as_ggx(demo, tmp_path):
+    """The default fallback is fitted (with its residual map); ``--preview mapped`` brings back
+    the closed-form maps, and the residual map goes with the fit. Both render as GGX."""
     asset, root = demo
+    maps = asset.parent / "maps"
+    residual = _pixels(maps / "preview_residual.exr")[..., 0]
+    assert residual.max() > 0 and np.all(residual >= 0)
+    metallic = _pixels(maps / "preview_metallic.exr")[..., 0]
+    assert np.all((metallic >= 0) & (metallic <= 1))
+    held_out = str(root / "capture" / "heldout.json")
+    assert main(["evaluate", str(asset), held_out, "-o", str(tmp_path / "fitted"), "--model", "preview"]) == 0
     folder = tmp_path / asset.parent.name  # a copy: the module's asset stays as the demo made it
     shutil.copytree(asset.parent, folder)
-    assert main(["asset", str(folder), "--preview", "fitted", "--force"]) == 0
-    residual = _pixels(folder / "maps" / "preview_residual.exr")[..., 0]
-    assert residual.max() > 0 and np.all(residual >= 0)
-    metallic = _pixels(folder / "maps" / "preview_metallic.exr")[..., 0]
-    assert np.all((metallic >= 0) & (metallic <= 1))
-    assert main(["evaluate", str(folder), str(root / "capture" / "heldout.json"), "-o", str(tmp_path / "ggx"),
-                 "--model", "preview"]) == 0
-    report = json.loads((tmp_path / "ggx" / "evaluate.json").read_text())
-    assert report["model"] == "preview" and report["mean_relight_error"] < 1.0
+    assert main(["asset", str(folder), "--preview", "mapped", "--force"]) == 0
+    assert not (folder / "maps" / "preview_residual.exr").exists()
+    assert main(["evaluate", str(folder), held_out, "-o", str(tmp_path / "mapped"), "--model", "preview"]) == 0
+    for name in ("fitted", "mapped"):
+        report = json.loads((tmp_path / name / "evaluate.json").read_text())
+        assert report["model"] == "preview" and report["mean_relight_error"] < 1.0
+        print(f"demo fallback as GGX, {name}: {report['mean_relight_error']:.3f}")
 
 
 def test_gltf_carries_the_fallback_with_its_extensions(demo, tmp_path):

@@ -165,7 +165,8 @@ def strip(tmp_path_factory):
     run_stage(folder, "capture", capture.Config(manifest=manifest))
     run_stage(folder, "mesh")
     truth = _author_upstream(folder)
-    result = run_stage(folder, "asset", asset.Config(gutter=GUTTER))
+    # the closed-form preview mapping: test_preview_network_and_binding checks its values
+    result = run_stage(folder, "asset", asset.Config(gutter=GUTTER, preview="mapped"))
     assert result["status"] == "ran"
     return folder, truth, result
 

@@ -75,10 +75,11 @@ def export_mtlx(asset_file: str | Path, out_dir: str | Path) -> Path:
     """
     stage = open_asset(asset_file)
     name = usdio.asset_name(stage)
+    textures = preview_textures(stage)  # every input checked before anything is written
     out_dir = Path(out_dir)
     (out_dir / "maps").mkdir(parents=True, exist_ok=True)
     maps = {}
-    for key, source in preview_textures(stage).items():
+    for key, source in textures.items():
         shutil.copyfile(source, out_dir / "maps" / source.name)
         maps[key] = f"maps/{source.name}"
     return openpbr.write_mtlx(out_dir / f"{name}.mtlx", maps, material_name=f"{name}_SVBRDF")
@@ -161,6 +162,7 @@ def export_arkit_usdz(asset_file: str | Path, out_dir: str | Path) -> Path:
 
     stage = open_asset(asset_file)
     name = usdio.asset_name(stage)
+    preview_textures(stage)  # every input checked before anything is written
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     package = out_dir / f"{name}_arkit.usdz"

@@ -166,3 +166,24 @@ def test_gltf_carries_the_fallback_with_its_extensions(demo, tmp_path):
     decoded = convert_colour(np.repeat(encoded[..., None], 3, -1), "srgb_tx", "lin_rec709")[..., 0]
     f0 = ((preview.inputs["ior"][..., 0] - 1) / (preview.inputs["ior"][..., 0] + 1)) ** 2
     np.testing.assert_allclose(0.04 * specular["specularColorFactor"][0] * decoded, f0, rtol=0.05, atol=2e-3)
+
+
+@pytest.mark.parametrize("fmt", ["mtlx", "usdz", "gltf"])
+def test_export_of_a_missing_asset_is_one_error_and_writes_nothing(fmt, tmp_path, capsys):
+    code = main(["export", fmt, str(tmp_path / "nothing.usda"), "-o", str(tmp_path / "out")])
+    assert code != 0
+    err = capsys.readouterr().err
+    assert "nothing.usda" in err and "not found" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("fmt", ["mtlx", "usdz", "gltf"])
+def test_export_of_an_asset_missing_a_map_names_it_and_writes_nothing(fmt, demo, tmp_path, capsys):
+    asset, _ = demo
+    folder = tmp_path / asset.parent.name
+    shutil.copytree(asset.parent, folder)
+    (folder / "maps" / "preview_roughness.exr").unlink()
+    code = main(["export", fmt, str(folder), "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code != 0 and "preview_roughness.exr" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()

@@ -23,9 +23,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from scipy import ndimage
 
 from . import conventions
+from .brdf.ggx import F0_GRID, f0_to_ior  # noqa: F401  (the one F0 <-> ior convention: ggx.py)
 from .geometry.atlas import rasterise_texels
 from .imageio import DETERMINISTIC_METADATA, pin_tiff_dates, write_image
 
@@ -298,14 +300,8 @@ def lobe_albedo(cz: np.ndarray, exponent: np.ndarray) -> np.ndarray:
     return np.where((cz > 0) & (n > 0), albedo, 0.0)
 
 
-#: Largest dielectric F0 the preview carries (ior ~ 18.9).
-F0_MAX = 0.9
-
-
-def f0_to_ior(f0: np.ndarray) -> np.ndarray:
-    """Dielectric IOR whose normal-incidence Fresnel ``((ior - 1) / (ior + 1))^2`` is ``f0``."""
-    root = np.sqrt(np.clip(np.asarray(f0, dtype=np.float64), 0.0, F0_MAX))
-    return (1.0 + root) / (1.0 - root)
+#: Largest dielectric F0 the preview carries (ior ~ 38), the GGX model's own ceiling.
+F0_MAX = float(F0_GRID[-1])
 
 
 #: Specular fraction of the normal-incidence albedo, ``lobe / (lobe + diffuse)`` (luminance),

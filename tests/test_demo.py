@@ -50,7 +50,10 @@ def _assert_texels_conserve_energy(asset_file, samples: int = 2000):
     clusters = asset.index[rows, cols]
     cosines = np.cos(np.radians(np.arange(0.0, 90.0, 5.0)))
     basis_albedo = lafortune.directional_albedo(asset.params, cosines)  # (C, B, 3, T)
-    weights = np.stack([asset.weights[c][r, k] for c, r, k in zip(clusters, rows, cols)])  # (n, B)
+    weights = np.zeros((len(rows), asset.basis_count))
+    for c in np.unique(clusters):  # one gather per cluster's weight texture
+        mine = clusters == c
+        weights[mine] = asset.weights[c][rows[mine], cols[mine]]
     albedo = np.einsum("nb,nbct->nct", weights, basis_albedo[clusters])
     assert albedo.max() <= 1.0 + 1e-3, albedo.max()
 

@@ -33,16 +33,10 @@ class ExportError(ValueError):
 
 
 def open_asset(asset_file: str | Path):
-    """The asset's USD file as a ``Usd.Stage`` (an :class:`ExportError` naming the file if not)."""
-    from pxr import Usd
+    """The asset's USD file as a ``Usd.Stage`` (the renderer's reader, one error naming the file)."""
+    from ..render.asset import open_stage
 
-    asset_file = Path(asset_file)
-    if not asset_file.is_file():
-        raise ExportError(f"{asset_file}: asset file not found")
-    stage = Usd.Stage.Open(str(asset_file))
-    if stage is None:
-        raise ExportError(f"{asset_file}: not a USD file")
-    return stage
+    return open_stage(Path(asset_file))
 
 
 def preview_textures(stage) -> dict[str, Path]:

@@ -477,15 +477,19 @@ def _read_params(prim, clusters: int, bases: int, lobes: int) -> np.ndarray:
                                  arrays["exponent"].reshape(lobe_shape)).astype(np.float64)
 
 
-def _open_stage(stage_or_path):
-    """A ``Usd.Stage`` as given, or opened from a USD file path."""
+def open_stage(stage_or_path):
+    """A ``Usd.Stage`` as given, or opened from a USD file path (an :class:`AssetError` naming
+    the file when it is missing or not USD)."""
     from pxr import Usd
 
     if isinstance(stage_or_path, Usd.Stage):
         return stage_or_path
     if not Path(stage_or_path).is_file():
         raise AssetError(f"{stage_or_path}: asset file not found")
-    return Usd.Stage.Open(str(stage_or_path))
+    stage = Usd.Stage.Open(str(stage_or_path))
+    if stage is None:
+        raise AssetError(f"{stage_or_path}: not a USD file")
+    return stage
 
 
 def load_asset(stage_or_path) -> LafortuneAsset:
@@ -499,7 +503,7 @@ def load_asset(stage_or_path) -> LafortuneAsset:
     ------
     AssetError naming the prim, attribute or file that breaks the contract.
     """
-    stage = _open_stage(stage_or_path)
+    stage = open_stage(stage_or_path)
     material = find_material(stage)
     lobes = int(_attribute(material, "lobeCount"))
     clusters = int(_attribute(material, "clusterCount"))
@@ -624,7 +628,7 @@ def load_preview(stage_or_path) -> PreviewAsset:
     ------
     AssetError naming the prim, input or file that cannot be read.
     """
-    stage = _open_stage(stage_or_path)
+    stage = open_stage(stage_or_path)
     material = find_material(stage)
     shader = _preview_surface(stage, material)
     inputs = {name: _preview_input(stage, shader, name, default) for name, default in PREVIEW_INPUTS.items()}

@@ -191,7 +191,9 @@ def _demo(args) -> int:
 
 # --------------------------------------------------------------------------- export
 #: ``svbrdf export`` formats -> (function of pipeline.exports.packages, what it writes).
-EXPORT_FORMATS = {"mtlx": ("export_mtlx", "OUT/<name>.mtlx (OpenPBR Surface on the preview maps) + OUT/maps/"),
+EXPORT_FORMATS = {"usd": ("export_usd", "OUT/<name>.usdc + OUT/maps/ (the published asset, all three looks, self-contained)"),
+                  "mitsuba": ("export_mitsuba", "OUT/<name>.xml + one scene per shot, the exact SVBRDF (plugins/mitsuba)"),
+                  "mtlx": ("export_mtlx", "OUT/<name>.mtlx (OpenPBR Surface on the preview maps) + OUT/maps/"),
                   "usdz": ("export_arkit_usdz", "OUT/<name>_arkit.usdz (ARKit: UsdPreviewSurface, 8-bit PNG)"),
                   "gltf": ("export_gltf", "OUT/<name>.glb (glTF 2.0 metallic-roughness, KHR_materials_ior/specular)")}
 
@@ -200,7 +202,10 @@ def _export(args) -> int:
     from .exports import packages
 
     function, _ = EXPORT_FORMATS[args.format]
-    path = getattr(packages, function)(_asset_file(args.asset), args.output)
+    options = {"shots": args.shots, "spp": args.spp} if args.format == "mitsuba" else {}
+    if args.shots is not None and not options:
+        raise ValueError(f"--shots is for the mitsuba export, not {args.format}")
+    path = getattr(packages, function)(_asset_file(args.asset), args.output, **options)
     print(f"wrote {path}")
     return 0
 
@@ -237,6 +242,9 @@ def add_commands(commands, common) -> None:
                      help="; ".join(f"{k}: {v[1]}" for k, v in sorted(EXPORT_FORMATS.items())))
     sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
     sub.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    sub.add_argument("--shots", type=Path,
+                     help="mitsuba: a manifest v1 whose cameras and lights to write (default: the capture's)")
+    sub.add_argument("--spp", type=int, default=64, help="mitsuba: samples per pixel of the shot scenes (default 64)")
     common(sub)
     sub.set_defaults(handler=_export)
 

@@ -8,6 +8,7 @@ and ball <= 0.09 are the product targets).
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -22,12 +23,44 @@ BLOB_BOUND = 0.10
 #: Ball: the product target, with the defaults (automatic |M|: the held-out shots keep the one
 #: material in one cluster; the seed's rule with |M| = 1 gives the same).
 BALL_BOUND = 0.09
+#: Mitsuba 3 render of the exported asset against this renderer's (issue 15): measured 0.0007
+#: (blob) and 0.003 (ball) mean at 64 spp against 8 x 8 supersampling; here against evaluate's
+#: 2 x 2, whose own sampling noise is most of the difference.
+MITSUBA_BOUND = 0.03
 
 
 def _relight(manifest, heldout, out, **configs):
     asset = pipeline.reconstruct(manifest, out / "assets", **configs)
     assert main(["-q", "evaluate", str(asset), str(heldout), "-o", str(out / "eval")]) == 0
     return json.loads((out / "eval" / "evaluate.json").read_text())
+
+
+def _mitsuba_against_renderer(result, heldout, out, capsys, label):
+    """Issue 15's check: the asset's Mitsuba 3 export (the ``lafortune_svbrdf`` plugin) at 64 spp
+    against this renderer's held-out renders (evaluate's, exposure divided out), per shot."""
+    from pipeline.evaluate import relight_error
+    from pipeline.exports import mitsuba
+    from pipeline.imageio import read_linear, WORKING_SPACE
+    from pipeline.manifest import load_manifest
+    from pipeline.render.asset import load_asset
+    from pipeline.render.renderer import Geometry, coverage_mask
+
+    try:
+        mitsuba.set_variant()
+    except RuntimeError as error:
+        pytest.skip(str(error))
+    asset = result["asset"]
+    assert main(["-q", "export", "mitsuba", asset, "-o", str(out / "mitsuba"), "--shots", str(heldout)]) == 0
+    geometry = Geometry.from_asset(load_asset(asset))
+    errors = []
+    for shot, entry in zip(load_manifest(heldout).shots, result["shots"]):
+        exposure = shot.exposure if shot.image is not None else 1.0  # evaluate merges brackets to 1
+        ours = read_linear(out / "eval" / entry["render"], WORKING_SPACE)[0] / exposure
+        theirs = mitsuba.render_scene(out / "mitsuba" / f"{Path(shot.images[0]).stem}.xml")
+        errors.append(relight_error(theirs, ours, coverage_mask(geometry, shot.camera)))
+    with capsys.disabled():
+        print(f"{label}: Mitsuba 3 (64 spp) against this renderer, per shot {' '.join(f'{e:.4f}' for e in errors)}")
+    assert max(errors) <= MITSUBA_BOUND
 
 
 def _print(label, result, capsys):
@@ -42,6 +75,7 @@ def test_blob_relighting(blob_dir, tmp_path, capsys):
     _print("blob (|M|=3)", result, capsys)
     assert len(result["shots"]) == 8
     assert result["mean_relight_error"] <= BLOB_BOUND
+    _mitsuba_against_renderer(result, blob_dir / "heldout.json", tmp_path, capsys, "blob")
 
 
 def test_ball_relighting(ball_dir, tmp_path, capsys):
@@ -51,3 +85,4 @@ def test_ball_relighting(ball_dir, tmp_path, capsys):
     assert len(result["shots"]) == 16
     assert fit["clusters"] == 1  # before the held-out cap: 4 clusters, relighting 0.186
     assert result["mean_relight_error"] <= BALL_BOUND
+    _mitsuba_against_renderer(result, ball_dir / "heldout.json", tmp_path, capsys, "DiLiGenT ball")

@@ -56,16 +56,11 @@ def mesh_arrays(preview, meters_per_unit: float, up_axis: str):
     positions, normals : (n, 3) float32; uvs : (n, 2) float32 (glTF orientation);
     indices : (nf * 3,) uint32.
     """
-    rotation = _up_axis_rotation(up_axis)
-    corners = preview.faces.reshape(-1)
-    positions = preview.vertices[corners] @ rotation.T * meters_per_unit
-    normals = preview.corner_normals.reshape(-1, 3) @ rotation.T
-    st = preview.corner_st.reshape(-1, 2)
-    uvs = np.column_stack([st[:, 0], 1.0 - st[:, 1]])
-    table = np.column_stack([positions, normals, uvs]).astype(np.float32)
-    unique, indices = np.unique(table, axis=0, return_inverse=True)
-    return (np.ascontiguousarray(unique[:, :3]), np.ascontiguousarray(unique[:, 3:6]),
-            np.ascontiguousarray(unique[:, 6:8]), indices.reshape(-1).astype(np.uint32))
+    from .packages import shared_vertices
+
+    positions, normals, st, indices = shared_vertices(preview, _up_axis_rotation(up_axis), meters_per_unit)
+    uvs = np.column_stack([st[:, 0], 1.0 - st[:, 1]]).astype(np.float32)
+    return positions, normals, uvs, indices
 
 
 #: The dielectric F0 of glTF's default ior (1.5): KHR_materials_specular scales it.

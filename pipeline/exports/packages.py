@@ -1,6 +1,7 @@
-"""File exports of a published asset: the OpenPBR network as ``.mtlx``, and an ARKit USDZ.
+"""File exports of a published asset: the self-contained USD, the OpenPBR network as ``.mtlx``, an
+ARKit USDZ (and, in their own modules, glTF and Mitsuba 3 scenes).
 
-Both read the asset's USD file as a DCC does (the interface ``<name>.usda``, rig off) and
+All read the asset's USD file as a DCC does (the interface ``<name>.usda``, rig off) and
 write nothing next to it: every output goes under the folder given, atomically.
 
 ARKit USDZ (``UsdUtils.CreateNewARKitUsdzPackage``)
@@ -143,6 +144,72 @@ def _png_maps(published, name: str, folder: Path) -> None:
         texture.GetInput("file").Set(Sdf.AssetPath(f"./{png.name}"))
 
 
+def shared_vertices(geometry, rotation: np.ndarray | None = None, scale: float = 1.0):
+    """Vertices of an asset's triangles shared where corners agree in position, normal and st.
+
+    Parameters
+    ----------
+    geometry : a :class:`pipeline.render.asset.AssetGeometry` (world space, per-corner normals/st).
+    rotation : (3, 3) applied to positions and normals (default none); scale : to positions.
+
+    Returns
+    -------
+    positions, normals : (n, 3) float32; st : (n, 2) float32 (USD orientation);
+    indices : (nf * 3,) uint32, three per triangle.
+    """
+    rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    positions = geometry.vertices[geometry.faces.reshape(-1)] @ rotation.T * scale
+    normals = geometry.corner_normals.reshape(-1, 3) @ rotation.T
+    table = np.column_stack([positions, normals, geometry.corner_st.reshape(-1, 2)]).astype(np.float32)
+    unique, indices = np.unique(table, axis=0, return_inverse=True)
+    return (np.ascontiguousarray(unique[:, :3]), np.ascontiguousarray(unique[:, 3:6]),
+            np.ascontiguousarray(unique[:, 6:8]), indices.reshape(-1).astype(np.uint32))
+
+
+def export_usd(asset_file: str | Path, out_dir: str | Path) -> Path:
+    """Write ``OUT/<name>.usdc`` with its textures in ``OUT/maps/``: the published asset, self-contained.
+
+    All three looks (``LafortuneSVBRDFAPI``, OpenPBR, UsdPreviewSurface) and the mesh, flattened
+    into one layer; the capture rig and the pipeline scope are left out; every texture the layer
+    names is copied and its path rewritten to ``./maps/<file>``.
+
+    Returns
+    -------
+    The ``.usdc`` path.
+    """
+    from pxr import UsdUtils
+
+    stage = open_asset(asset_file)
+    name = usdio.asset_name(stage)
+    published = _published_stage(stage, name)
+    layer = published.GetRootLayer()
+    sources = {}
+
+    def relocate(path: str) -> str:
+        if not path:
+            return path
+        source = Path(path)
+        if not source.is_file():
+            raise ExportError(f"{asset_file}: texture {path!r} not found")
+        target = sources.setdefault(source.name, source)
+        if target != source:
+            raise ExportError(f"{asset_file}: two textures named {source.name} ({target}, {source})")
+        return f"./maps/{source.name}"
+
+    UsdUtils.ModifyAssetPaths(layer, relocate)  # checks every texture before anything is written
+    out_dir = Path(out_dir)
+    (out_dir / "maps").mkdir(parents=True, exist_ok=True)
+    for file_name, source in sources.items():
+        temporary = out_dir / "maps" / f".{file_name}.tmp"
+        shutil.copyfile(source, temporary)
+        temporary.replace(out_dir / "maps" / file_name)
+    target = out_dir / f"{name}.usdc"
+    temporary = out_dir / f".{name}.tmp.usdc"
+    layer.Export(str(temporary))
+    temporary.replace(target)
+    return target
+
+
 def export_arkit_usdz(asset_file: str | Path, out_dir: str | Path) -> Path:
     """Write ``OUT/<name>_arkit.usdz``: the preview look for AR viewers (see the module).
 
@@ -179,3 +246,11 @@ def export_gltf(asset_file: str | Path, out_dir: str | Path) -> Path:
     from .gltf import export_gltf as write
 
     return write(asset_file, out_dir)
+
+
+def export_mitsuba(asset_file: str | Path, out_dir: str | Path, shots: str | Path | None = None,
+                   spp: int = 64) -> Path:
+    """Mitsuba 3 scenes with the exact SVBRDF: see :mod:`pipeline.exports.mitsuba`."""
+    from .mitsuba import export_mitsuba as write
+
+    return write(asset_file, out_dir, shots=shots, spp=spp)

@@ -14,19 +14,8 @@ from pxr import Usd, UsdShade, UsdUtils
 
 from pipeline import usdio
 from pipeline.cli import main
-from pipeline.commands import run_demo
 from pipeline.exports import openpbr, packages
 from pipeline.imageio import convert_colour
-from pipeline.synth import SynthConfig
-
-
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    """A small demo asset (synth -> run -> evaluate), and its folder."""
-    root = tmp_path_factory.mktemp("exports")
-    config = SynthConfig(shape="blob", shots=10, heldout=2, width=64, height=64, materials=2, subdivisions=3)
-    result = run_demo(root, synth_config=config, materials=2)
-    return result["asset"], root
 
 
 def _pixels(path) -> np.ndarray:
@@ -168,7 +157,7 @@ def test_gltf_carries_the_fallback_with_its_extensions(demo, tmp_path):
     np.testing.assert_allclose(0.04 * specular["specularColorFactor"][0] * decoded, f0, rtol=0.05, atol=2e-3)
 
 
-@pytest.mark.parametrize("fmt", ["mtlx", "usdz", "gltf"])
+@pytest.mark.parametrize("fmt", ["usd", "mitsuba", "mtlx", "usdz", "gltf"])
 def test_export_of_a_missing_asset_is_one_error_and_writes_nothing(fmt, tmp_path, capsys):
     code = main(["export", fmt, str(tmp_path / "nothing.usda"), "-o", str(tmp_path / "out")])
     assert code != 0
@@ -177,7 +166,7 @@ def test_export_of_a_missing_asset_is_one_error_and_writes_nothing(fmt, tmp_path
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("fmt", ["mtlx", "usdz", "gltf"])
+@pytest.mark.parametrize("fmt", ["usd", "mitsuba", "mtlx", "usdz", "gltf"])
 def test_export_of_an_asset_missing_a_map_names_it_and_writes_nothing(fmt, demo, tmp_path, capsys):
     asset, _ = demo
     folder = tmp_path / asset.parent.name

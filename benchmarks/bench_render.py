@@ -58,7 +58,7 @@ def main() -> None:
         render(asset, camera, light, 1, geometry=geometry)  # warm the numba kernels
         _report("asset sphere", render(asset, camera, light, K, geometry=geometry), build)
 
-    blob = Path("/work/shared/captures/blob/mesh.ply")
+    blob = Path(__file__).resolve().parents[2] / "shared" / "captures" / "blob" / "mesh.ply"
     if blob.is_file():
         from pipeline.geometry.mesh import load_mesh
 

@@ -1,6 +1,6 @@
 """Relighting error of an asset against held-out photographs.
 
-Definition (the project's one; ``/work/shared/tools/relight_error.py`` computes the same)
+Definition (the project's one; ``../shared/tools/relight_error.py`` beside the checkout computes the same)
     A pixel is *interior* when it and its 8 neighbours are covered by the object (the mesh seen
     through the shot's camera at the pixel centre) and have radiance > ``floor`` (1e-4, summed
     over channels) in the photograph; pixels on the image border have missing neighbours and

@@ -20,7 +20,8 @@ from pipeline.synth import SynthConfig, look_at, synth_scene, write_ply
 sys.path.insert(0, str(Path(__file__).resolve().parent / "render"))
 from asset_writer import mesh_transform, sphere_asset  # noqa: E402
 
-TOOL = Path("/work/shared/tools/relight_error.py")
+#: The shared tool the issues quote, beside the checkout (CI puts ../shared there).
+TOOL = Path(__file__).resolve().parents[2] / "shared" / "tools" / "relight_error.py"
 
 
 @pytest.fixture(scope="module")

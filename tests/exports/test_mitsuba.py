@@ -105,6 +105,11 @@ def test_the_lights_follow_the_manifest(mi, demo, tmp_path):
     camera = Camera(48, 48, 60.0, 60.0, 24.0, 24.0, conventions.look_at(eye, centre))
     geometry = Geometry.from_asset(asset)
     usdc = mitsuba_export.export_mitsuba(asset_file, tmp_path, spp=16).with_suffix(".usdc")
+    # without --shots: the capture's own shots, from the asset's rig, each a scene Mitsuba loads
+    training = load_manifest(asset_file.parents[2] / "capture" / "capture.json", check_images=False).shots
+    listing = json.loads((tmp_path / "shots.json").read_text())["shots"]
+    assert len(listing) == len(training)
+    assert len(mi.load_file(str(tmp_path / listing[0]["scene"])).sensors()) == 1
     for light in (Light("point", np.array([2.0, 1.5, 1.0]) * 4.0, position=centre + radius * np.array([10.0, -14.0, 12.0])),
                   Light("directional", np.array([0.7, 0.8, 0.9]), direction=np.array([0.0, -0.8, 0.6]))):
         scene = tmp_path / f"{light.kind}.xml"

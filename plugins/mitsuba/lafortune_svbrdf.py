@@ -100,7 +100,9 @@ def _bsdf_class():
 
         def __init__(self, props):
             mi.BSDF.__init__(self, props)
-            filename = str(mi.file_resolver().resolve(props.get("filename", "")))
+            if not props.get("filename", ""):
+                raise ValueError(f"{PLUGIN_NAME}: the 'filename' property (the asset's USD file) is required")
+            filename = str(mi.file_resolver().resolve(props.get("filename")))
             data = read_asset_arrays(filename)
             self.filename = filename
             self.height, self.width = data["height"], data["width"]

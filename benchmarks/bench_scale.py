@@ -87,7 +87,7 @@ def print_tables(rows: list[dict]) -> None:
               + "".join(f"{r['stages'].get(s, float('nan')):>11.1f}" for s in stages)
               + f"{r['run_seconds']:>9.1f}{r['peak_rss_gb']:>8.2f}"
               + (f"{r['relight_error']:>9.4f}" if "relight_error" in r else f"{'-':>9}"))
-    steps = list(rows[-1]["fit_timings"])
+    steps = list(dict.fromkeys(step for r in rows for step in r["fit_timings"]))  # every size's steps
     print(f"\nfit timings (s)\n{'size':>6}" + "".join(f"{s[:9]:>10}" for s in steps))
     for r in rows:
         print(f"{r['size']:>6}" + "".join(f"{float(r['fit_timings'].get(s, float('nan'))):>10.1f}" for s in steps))

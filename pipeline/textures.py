@@ -23,11 +23,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from scipy import ndimage
 
 from . import conventions
-from .brdf.ggx import F0_GRID, f0_to_ior  # noqa: F401  (the one F0 <-> ior convention: ggx.py)
+from .brdf.ggx import F0_GRID, f0_to_ior  # the one F0 <-> ior convention
 from .geometry.atlas import rasterise_texels
 from .imageio import DETERMINISTIC_METADATA, pin_tiff_dates, write_image
 

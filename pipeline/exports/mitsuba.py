@@ -265,18 +265,3 @@ def render_scene(scene_file: str | Path, spp: int | None = None, variant: str = 
     scene = mi.load_file(str(scene_file))
     image = mi.render(scene, spp=spp or 0)
     return np.asarray(image, dtype=np.float32)[..., :3]
-
-
-def render_shots(scene_dir: str | Path, out_dir: str | Path, spp: int | None = None,
-                 variant: str = DEFAULT_VARIANT) -> list[Path]:
-    """Render every shot scene of an export to ``out_dir/<shot>.exr`` (``svbrdf evaluate --renders``)."""
-    from ..imageio import write_image
-
-    scene_dir, out_dir = Path(scene_dir), Path(out_dir)
-    listing = json.loads((scene_dir / "shots.json").read_text())
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for entry in listing["shots"]:
-        image = render_scene(scene_dir / entry["scene"], spp, variant)
-        written.append(write_image(out_dir / f"{Path(entry['scene']).stem}.exr", image, "float"))
-    return written

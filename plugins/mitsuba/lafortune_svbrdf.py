@@ -122,18 +122,12 @@ def _bsdf_class():
             col = dr.clip(col, 0, self.width - 1)
             return mi.Int32(row) * self.width + mi.Int32(col)
 
-        def _own(self, uv, active):
-            """The texel containing ``uv`` and its cluster (-1 when empty)."""
-            x = uv.x * self.width  # pipeline.conventions.st_to_texel: t = 1 is row 0
-            y = (1.0 - uv.y) * self.height
-            texel = self._texel(mi.Int32(dr.floor(y)), mi.Int32(dr.floor(x)))
-            return dr.gather(mi.Int32, self.index, texel, active), texel
-
         def _corners(self, uv, active):
             """The 2x2 corners: list of (cluster, flat texel, bilinear factor, valid)."""
-            own, _ = self._own(uv, active)
-            x = uv.x * self.width
+            x = uv.x * self.width  # pipeline.conventions.st_to_texel: t = 1 is row 0
             y = (1.0 - uv.y) * self.height
+            own_texel = self._texel(mi.Int32(dr.floor(y)), mi.Int32(dr.floor(x)))
+            own = dr.gather(mi.Int32, self.index, own_texel, active)  # the texel containing uv
             xc, yc = x - 0.5, y - 0.5  # lattice of texel centres
             x0, y0 = dr.floor(xc), dr.floor(yc)
             fx, fy = xc - x0, yc - y0
@@ -173,9 +167,9 @@ def _bsdf_class():
                 channels.append(value)
             return channels
 
-        def brdf(self, si, u, v, active):
-            """``f (Color3f)`` at ``si.uv`` for local light ``u`` and view ``v``."""
-            corners = self._corners(si.uv, active)
+        def brdf(self, corners, u, v):
+            """``f (Color3f)`` at the point of ``corners`` (:meth:`_corners`) for local light ``u``
+            and view ``v``."""
             total = [mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)]
             for cluster, texel, factor, valid in corners:
                 for basis in range(self.bases):
@@ -186,14 +180,17 @@ def _bsdf_class():
                         total[channel] += dr.select(valid_b, weight * f[channel], 0.0)
             return mi.Color3f(total[0], total[1], total[2])
 
-        def eval(self, ctx, si, wo, active=True):
+        def _eval(self, corners, si, wo, active):
             cosine = mi.Frame3f.cos_theta(wo)
             active = mi.Bool(active) & (cosine > 0)
-            value = self.brdf(si, wo, si.wi, active) * cosine
+            value = self.brdf([(c, t, f, valid & active) for c, t, f, valid in corners], wo, si.wi) * cosine
             return dr.select(active, value, mi.Color3f(0.0))
 
+        def eval(self, ctx, si, wo, active=True):
+            return self._eval(self._corners(si.uv, active), si, wo, active)
+
         # ------------------------------------------------------------------ sampling
-        def _mixture(self, si, active):
+        def _mixture(self, corners, si):
             """Components of the sampling mixture: every (corner, basis, lobe) of the evaluation.
 
             Returns
@@ -204,7 +201,7 @@ def _bsdf_class():
             v = si.wi
             diffuse = mi.Float(0.0)
             lobes = []
-            for cluster, texel, factor, valid in self._corners(si.uv, active):
+            for cluster, texel, factor, valid in corners:
                 for basis in range(self.bases):
                     weight = dr.maximum(self._weight(cluster, texel, basis, valid) * factor, 0.0)
                     valid_b = valid & (weight > 0)
@@ -243,7 +240,7 @@ def _bsdf_class():
 
         def pdf(self, ctx, si, wo, active=True):
             active = mi.Bool(active) & (mi.Frame3f.cos_theta(wo) > 0)
-            diffuse, lobes = self._mixture(si, active)
+            diffuse, lobes = self._mixture(self._corners(si.uv, active), si)
             diffuse_p, lobe_p = self._normalised(diffuse, lobes)
             return dr.select(active, self._mixture_pdf(wo, diffuse_p, lobe_p, lobes), 0.0)
 
@@ -252,7 +249,8 @@ def _bsdf_class():
 
         def sample(self, ctx, si, sample1, sample2, active=True):
             active = mi.Bool(active)
-            diffuse, lobes = self._mixture(si, active)
+            corners = self._corners(si.uv, active)  # one lookup for the mixture and the value
+            diffuse, lobes = self._mixture(corners, si)
             diffuse_p, lobe_p = self._normalised(diffuse, lobes)
             wo = mi.warp.square_to_cosine_hemisphere(sample2)
             glossy = mi.Bool(False)
@@ -275,7 +273,7 @@ def _bsdf_class():
             bs.sampled_type = dr.select(glossy, mi.UInt32(+mi.BSDFFlags.GlossyReflection),
                                         mi.UInt32(+mi.BSDFFlags.DiffuseReflection))
             active &= (mi.Frame3f.cos_theta(wo) > 0) & (bs.pdf > 0)
-            value = self.eval(ctx, si, wo, active)
+            value = self._eval(corners, si, wo, active)
             weight = value * dr.rcp(dr.select(active, bs.pdf, 1.0))
             return bs, dr.select(active, weight, mi.Color3f(0.0))
 

@@ -11,6 +11,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
+	$(VENV)/bin/svbrdf precompile  # the fit's numba kernels, ahead of time (pipeline/precompile.py)
 	touch $@
 
 venv: $(VENV)/.installed

@@ -9,6 +9,7 @@
     svbrdf render ASSET --camera ... --light ...   render the asset under a camera and light
     svbrdf evaluate ASSET HELDOUT.json -o DIR  relight under held-out shots, compare with photographs
     svbrdf synth FOLDER [options]              write a synthetic capture with known truth
+    svbrdf precompile                          compile the fit's kernels into the user cache (once per install)
 """
 from __future__ import annotations
 

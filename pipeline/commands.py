@@ -143,6 +143,20 @@ def _synth(args) -> int:
     return 0
 
 
+def _precompile(args) -> int:
+    from .precompile import precompile
+
+    seconds = precompile()
+    print(f"compiled the fit's kernels in {seconds:.1f} s (cache: {cache_folder()})")
+    return 0
+
+
+def cache_folder() -> str:
+    from ._numba_cache import cache_root
+
+    return str(cache_root())
+
+
 # --------------------------------------------------------------------------- demo
 #: The demo's synthetic capture (``svbrdf demo``, ``make demo``): 32 views (9 samples per
 #: lumitexel; the former 20 views of 192^2 gave 5.8 and relit at 0.203 with the defaults).
@@ -212,7 +226,7 @@ def _export(args) -> int:
 
 # --------------------------------------------------------------------------- registration
 def add_commands(commands, common) -> None:
-    """Register render, evaluate, export, report, synth and demo on the ``svbrdf`` parser."""
+    """Register render, evaluate, export, report, synth, precompile and demo on the ``svbrdf`` parser."""
     sub = commands.add_parser("render", help="render an asset under a camera and light (linear EXR)")
     sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
     sub.add_argument("--camera", type=Path, help="JSON file with a manifest-v1 camera object (width, height, fx, fy, cx, cy, world_to_camera)")
@@ -259,6 +273,11 @@ def add_commands(commands, common) -> None:
     common(sub)
     add_config_options(sub, SynthConfig)
     sub.set_defaults(handler=_synth)
+
+    sub = commands.add_parser("precompile", help="compile the fit's numba kernels into the user cache "
+                                                  "(make venv runs it; pipeline/precompile.py)")
+    common(sub)
+    sub.set_defaults(handler=_precompile)
 
     sub = commands.add_parser("demo", help="the main job on a synthetic capture: synth -> run -> evaluate -> report")
     sub.add_argument("output", type=Path, nargs="?", default=Path("out"), help="output folder (default out)")

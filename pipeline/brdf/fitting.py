@@ -50,6 +50,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from ..jit import prange_only
 from . import lafortune as lf
 
 DEFAULT_INTENSITY_WEIGHT = 2.0
@@ -110,6 +111,42 @@ def sample_rows(offsets: np.ndarray, sel: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- numba kernels
+# Explicit element loops instead of slice assignment (``acc[b] = g``, ``h += acc[b]``,
+# ``row[:, :] = 0``) in the kernels: numba compiles each array-expression or fancy-setslice
+# site through its generic broadcasting machinery, which cost ~8 of the 9 s of compiling
+# ``_combo_kernel`` (issue 19, cold start); the loops compile in milliseconds and run as fast.
+@njit(cache=True, fastmath=False)
+def _sum_blocks3(acc):
+    """acc (nb, m, n, p) summed over blocks in block order (deterministic), (m, n, p)."""
+    out = np.zeros(acc.shape[1:])
+    for b in range(acc.shape[0]):
+        for i in range(acc.shape[1]):
+            for j in range(acc.shape[2]):
+                for k in range(acc.shape[3]):
+                    out[i, j, k] += acc[b, i, j, k]
+    return out
+
+
+@njit(cache=True, fastmath=False)
+def _sum_blocks1(acc):
+    """acc (nb,) summed in block order."""
+    out = 0.0
+    for b in range(acc.shape[0]):
+        out += acc[b]
+    return out
+
+
+@njit(cache=True, fastmath=False)
+def _sum_blocks2(acc):
+    """acc (nb, m, n) summed over blocks in block order (deterministic), (m, n)."""
+    out = np.zeros(acc.shape[1:])
+    for b in range(acc.shape[0]):
+        for i in range(acc.shape[1]):
+            for j in range(acc.shape[2]):
+                out[i, j] += acc[b, i, j]
+    return out
+
+
 @njit(cache=True, fastmath=False)
 def _censored(r, s):
     """Sample ``s`` is censored (``r`` has a fourth, flag column and it is non-zero)."""
@@ -143,7 +180,55 @@ def _jac_into(params, j, c, dxy, dz, uz, jac):
     return val * uz
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(cache=True, fastmath=False)
+def _combo_block(params, t, sel, offsets, u, v, r, mat, want_grad, lo, hi, g):
+    """The work of :func:`_combo_kernel` for the selected lumitexels ``lo:hi``: adds their
+    gradient into ``g`` (m, 3, P) and returns (sse, sample count). Serial on purpose: the
+    parallel kernel only hands out blocks, so numba outlines a tiny loop body (its parfor
+    lowering of the whole body took seconds to compile)."""
+    m, _, p = params.shape
+    jac = np.zeros((m, 3, p))
+    res = np.zeros(3)
+    e = 0.0
+    cnt = 0.0
+    for li in range(lo, hi):
+        lum = sel[li]
+        for s in range(offsets[lum], offsets[lum + 1]):
+            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+            dz = float(u[s, 2]) * v[s, 2]
+            uz = u[s, 2]
+            res[0] = -r[s, 0]
+            res[1] = -r[s, 1]
+            res[2] = -r[s, 2]
+            for j in range(m):
+                tj = t[li, j]
+                if tj == 0.0:
+                    continue
+                for c in range(3):
+                    if want_grad:
+                        res[c] += tj * _jac_into(params, j, c, dxy, dz, uz, jac)
+                    else:
+                        res[c] += tj * lf.brdf_value(params[j], c, dxy, dz) * uz
+            cens = _censored(r, s)
+            if cens:  # one-sided: over-predicting a lower bound costs nothing
+                for c in range(3):
+                    if res[c] > 0.0:
+                        res[c] = 0.0
+            for c in range(3):
+                w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
+                e += res[c] * w
+                if want_grad and not (cens and res[c] == 0.0):
+                    for j in range(m):
+                        tw = 2.0 * t[li, j] * w
+                        if tw == 0.0:
+                            continue
+                        for q in range(p):
+                            g[j, c, q] += tw * jac[j, c, q]
+            cnt += 1.0
+    return e, cnt
+
+
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
     """Weighted SSE of ``pred_L = sum_j t[L, j] f_j u_z`` and its gradient wrt ``params``.
 
@@ -156,57 +241,12 @@ def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
     acc_n = np.zeros(nb)
     acc_g = np.zeros((nb, m, 3, p))
     for b in prange(nb):
-        jac = np.zeros((m, 3, p))
-        g = np.zeros((m, 3, p))
-        res = np.zeros(3)
-        e = 0.0
-        cnt = 0.0
-        lo = b * n_sel // nb
-        hi = (b + 1) * n_sel // nb
-        for li in range(lo, hi):
-            lum = sel[li]
-            for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-                dz = float(u[s, 2]) * v[s, 2]
-                uz = u[s, 2]
-                res[0] = -r[s, 0]
-                res[1] = -r[s, 1]
-                res[2] = -r[s, 2]
-                for j in range(m):
-                    tj = t[li, j]
-                    if tj == 0.0:
-                        continue
-                    for c in range(3):
-                        if want_grad:
-                            res[c] += tj * _jac_into(params, j, c, dxy, dz, uz, jac)
-                        else:
-                            res[c] += tj * lf.brdf_value(params[j], c, dxy, dz) * uz
-                cens = _censored(r, s)
-                if cens:  # one-sided: over-predicting a lower bound costs nothing
-                    for c in range(3):
-                        if res[c] > 0.0:
-                            res[c] = 0.0
-                for c in range(3):
-                    w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
-                    e += res[c] * w
-                    if want_grad and not (cens and res[c] == 0.0):
-                        for j in range(m):
-                            tw = 2.0 * t[li, j] * w
-                            if tw == 0.0:
-                                continue
-                            for q in range(p):
-                                g[j, c, q] += tw * jac[j, c, q]
-                cnt += 1.0
-        acc_e[b] = e
-        acc_n[b] = cnt
-        acc_g[b] = g
-    grad = np.zeros((m, 3, p))
-    for b in range(nb):
-        grad += acc_g[b]
-    return acc_e.sum(), grad, acc_n.sum()
+        acc_e[b], acc_n[b] = _combo_block(params, t, sel, offsets, u, v, r, mat, want_grad,
+                                          b * n_sel // nb, (b + 1) * n_sel // nb, acc_g[b])
+    return _sum_blocks1(acc_e), _sum_blocks3(acc_g), _sum_blocks1(acc_n)
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
     """out[li, k] = mean over the samples of lumitexel sel[li] of Delta^T M Delta for BRDF k."""
     nk = params.shape[0]
@@ -229,7 +269,7 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
             out[li, k] = e / (b - a) if b > a else 0.0
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _free_diffuse_error_kernel(params, sel, offsets, u, v, r, mat, lo, hi, out):
     """out[li, k]: mean of Delta^T M Delta for BRDF k with its diffuse term times the best
     factor in [lo, hi] for lumitexel sel[li] (exact: the error is quadratic in the factor)."""
@@ -269,11 +309,47 @@ def _free_diffuse_error_kernel(params, sel, offsets, u, v, r, mat, lo, hi, out):
             out[li, k] = max(e, 0.0) / (b - a) if b > a else 0.0
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(cache=True, fastmath=False)
+def _gn_block(params, sel, offsets, u, v, r, mat, lo, hi, h, grads):
+    """The work of :func:`_gn_kernel` for the selected lumitexels ``lo:hi``: adds J^T M J into
+    ``h`` (3P, 3P) and the SSE gradients into ``grads`` (rows lo:hi); returns (sse, count)."""
+    p = params.shape[1]
+    jac = np.zeros((3, p))
+    res = np.zeros(3)
+    e = 0.0
+    cnt = 0.0
+    for li in range(lo, hi):
+        lum = sel[li]
+        for s in range(offsets[lum], offsets[lum + 1]):
+            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+            dz = float(u[s, 2]) * v[s, 2]
+            for c in range(3):
+                res[c] = lf.radiance_jacobian_row(params, c, dxy, dz, u[s, 2], jac[c]) - r[s, c]
+            if _censored(r, s):
+                for c in range(3):
+                    if res[c] >= 0.0:  # inactive one-sided residual: no error, no Jacobian
+                        res[c] = 0.0
+                        for i in range(p):
+                            jac[c, i] = 0.0
+            for c in range(3):
+                w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
+                e += res[c] * w
+                for i in range(p):
+                    grads[li, c * p + i] += 2.0 * w * jac[c, i]
+                for c2 in range(3):
+                    mc = mat[c, c2]
+                    for i in range(p):
+                        ji = jac[c, i] * mc
+                        for k in range(p):
+                            h[c * p + i, c2 * p + k] += ji * jac[c2, k]
+            cnt += 1.0
+    return e, cnt
+
+
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _gn_kernel(params, sel, offsets, u, v, r, mat):
     """Gauss-Newton matrix J^T M J (3P, 3P), per-lumitexel SSE gradients (n_sel, 3P), SSE, count."""
-    p = params.shape[1]
-    q = 3 * p
+    q = 3 * params.shape[1]
     n_sel = sel.shape[0]
     nb = min(_BLOCKS, max(n_sel, 1))
     acc_h = np.zeros((nb, q, q))
@@ -281,39 +357,9 @@ def _gn_kernel(params, sel, offsets, u, v, r, mat):
     acc_n = np.zeros(nb)
     grads = np.zeros((n_sel, q))
     for b in prange(nb):
-        jac = np.zeros((3, p))
-        res = np.zeros(3)
-        lo = b * n_sel // nb
-        hi = (b + 1) * n_sel // nb
-        for li in range(lo, hi):
-            lum = sel[li]
-            for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-                dz = float(u[s, 2]) * v[s, 2]
-                for c in range(3):
-                    res[c] = lf.radiance_jacobian_row(params, c, dxy, dz, u[s, 2], jac[c]) - r[s, c]
-                if _censored(r, s):
-                    for c in range(3):
-                        if res[c] >= 0.0:  # inactive one-sided residual: no error, no Jacobian
-                            res[c] = 0.0
-                            for i in range(p):
-                                jac[c, i] = 0.0
-                for c in range(3):
-                    w = mat[c, 0] * res[0] + mat[c, 1] * res[1] + mat[c, 2] * res[2]
-                    acc_e[b] += res[c] * w
-                    for i in range(p):
-                        grads[li, c * p + i] += 2.0 * w * jac[c, i]
-                    for c2 in range(3):
-                        mc = mat[c, c2]
-                        for i in range(p):
-                            ji = jac[c, i] * mc
-                            for k in range(p):
-                                acc_h[b, c * p + i, c2 * p + k] += ji * jac[c2, k]
-                acc_n[b] += 1.0
-    h = np.zeros((q, q))
-    for b in range(nb):
-        h += acc_h[b]
-    return h, grads, acc_e.sum(), acc_n.sum()
+        acc_e[b], acc_n[b] = _gn_block(params, sel, offsets, u, v, r, mat, b * n_sel // nb,
+                                       (b + 1) * n_sel // nb, acc_h[b], grads)
+    return _sum_blocks2(acc_h), grads, _sum_blocks1(acc_e), _sum_blocks1(acc_n)
 
 
 # --------------------------------------------------------------------------- python wrappers
@@ -859,7 +905,7 @@ def add_lobe(params, n_factor: float = 0.2, height: float = 0.25) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- selection (6.1)
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _highlight_score(sel, offsets, u, v, exponent, out):
     for li in prange(sel.shape[0]):
         lum = sel[li]
@@ -920,7 +966,7 @@ def select_lumitexels(offsets, u, v, count: int, seed: int = 0, candidates=None,
 
 
 # --------------------------------------------------------------------------- assigned errors
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _assigned_kernel(basis, weights, cluster, sel, offsets, u, v, r, mat, out):
     """out[li] = sum over samples of lumitexel sel[li] of Delta^T M Delta, prediction
     ``sum_j weights[li, j] basis[cluster[li], j] u_z``."""
@@ -984,63 +1030,72 @@ def rms_of(sse_total: float, n_samples: int) -> float:
 
 
 # --------------------------------------------------------------------------- combination GN
-@njit(parallel=True, cache=True, fastmath=False)
-def _combo_gn_kernel(params, t, sel, offsets, u, v, r, mat):
-    """Gauss-Newton matrix of the combination ``sum_j t_j f_j u_z`` wrt all params, (m3P, m3P)."""
+@njit(cache=True, fastmath=False)
+def _combo_gn_block(params, t, sel, offsets, u, v, r, mat, lo, hi, acc):
+    """The work of :func:`_combo_gn_kernel` for the selected lumitexels ``lo:hi``, added into
+    ``acc`` (m3P, m3P)."""
     m, _, p = params.shape
     q = 3 * p
     nq = m * q
+    jac = np.zeros((m, 3, p))
+    row = np.zeros((3, nq))  # d pred_c / d params (flattened), per channel
+    for li in range(lo, hi):
+        lum = sel[li]
+        for s in range(offsets[lum], offsets[lum + 1]):
+            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
+            dz = float(u[s, 2]) * v[s, 2]
+            for c in range(3):
+                for i in range(nq):
+                    row[c, i] = 0.0
+            pred0, pred1, pred2 = 0.0, 0.0, 0.0
+            for j in range(m):
+                tj = t[li, j]
+                if tj == 0.0:
+                    continue
+                for c in range(3):
+                    val = _jac_into(params, j, c, dxy, dz, u[s, 2], jac)
+                    if c == 0:
+                        pred0 += tj * val
+                    elif c == 1:
+                        pred1 += tj * val
+                    else:
+                        pred2 += tj * val
+                    for k in range(p):
+                        row[c, j * q + c * p + k] = tj * jac[j, c, k]
+            if _censored(r, s):  # inactive one-sided residuals have no Jacobian
+                for i in range(nq):
+                    if pred0 >= r[s, 0]:
+                        row[0, i] = 0.0
+                    if pred1 >= r[s, 1]:
+                        row[1, i] = 0.0
+                    if pred2 >= r[s, 2]:
+                        row[2, i] = 0.0
+            for c in range(3):  # row[c] is non-zero only at channel-c parameters
+                for c2 in range(3):
+                    mc = mat[c, c2]
+                    for j in range(m):
+                        for k in range(p):
+                            i = j * q + c * p + k
+                            ri = row[c, i] * mc
+                            if ri == 0.0:
+                                continue
+                            for j2 in range(m):
+                                base = j2 * q + c2 * p
+                                for k2 in range(p):
+                                    acc[i, base + k2] += ri * row[c2, base + k2]
+
+
+@njit(parallel=prange_only(), cache=True, fastmath=False)
+def _combo_gn_kernel(params, t, sel, offsets, u, v, r, mat):
+    """Gauss-Newton matrix of the combination ``sum_j t_j f_j u_z`` wrt all params, (m3P, m3P)."""
+    m, _, p = params.shape
+    nq = m * 3 * p
     n_sel = sel.shape[0]
     nb = min(_BLOCKS, max(n_sel, 1))
     acc = np.zeros((nb, nq, nq))
     for b in prange(nb):
-        jac = np.zeros((m, 3, p))
-        row = np.zeros((3, nq))  # d pred_c / d params (flattened), per channel
-        for li in range(b * n_sel // nb, (b + 1) * n_sel // nb):
-            lum = sel[li]
-            for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-                dz = float(u[s, 2]) * v[s, 2]
-                row[:, :] = 0.0
-                pred0, pred1, pred2 = 0.0, 0.0, 0.0
-                for j in range(m):
-                    tj = t[li, j]
-                    if tj == 0.0:
-                        continue
-                    for c in range(3):
-                        val = _jac_into(params, j, c, dxy, dz, u[s, 2], jac)
-                        if c == 0:
-                            pred0 += tj * val
-                        elif c == 1:
-                            pred1 += tj * val
-                        else:
-                            pred2 += tj * val
-                        for k in range(p):
-                            row[c, j * q + c * p + k] = tj * jac[j, c, k]
-                if _censored(r, s):  # inactive one-sided residuals have no Jacobian
-                    if pred0 >= r[s, 0]:
-                        row[0, :] = 0.0
-                    if pred1 >= r[s, 1]:
-                        row[1, :] = 0.0
-                    if pred2 >= r[s, 2]:
-                        row[2, :] = 0.0
-                for c in range(3):  # row[c] is non-zero only at channel-c parameters
-                    for c2 in range(3):
-                        mc = mat[c, c2]
-                        for j in range(m):
-                            for k in range(p):
-                                i = j * q + c * p + k
-                                ri = row[c, i] * mc
-                                if ri == 0.0:
-                                    continue
-                                for j2 in range(m):
-                                    base = j2 * q + c2 * p
-                                    for k2 in range(p):
-                                        acc[b, i, base + k2] += ri * row[c2, base + k2]
-    h = np.zeros((nq, nq))
-    for b in range(nb):
-        h += acc[b]
-    return h
+        _combo_gn_block(params, t, sel, offsets, u, v, r, mat, b * n_sel // nb, (b + 1) * n_sel // nb, acc[b])
+    return _sum_blocks2(acc)
 
 
 def combo_hessian(params, t, offsets, u, v, r, sel, intensity_weight=DEFAULT_INTENSITY_WEIGHT):

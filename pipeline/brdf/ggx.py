@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from ..jit import prange_only
 from . import lafortune
 
 #: Roughness grid (UsdPreviewSurface / glTF / Principled ``roughness``, alpha = r^2),
@@ -284,7 +285,7 @@ def _grid_error(pa, pb, gram_yy, aa, ab, bb, c, w, g, base_out):
     return total
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=prange_only(), cache=True)
 def _fit_kernel(pa, pb, gram, aa, ab, bb, cluster, weights, shape, step, out_g, base, sse, total):
     """Coarse grid, then the fine grid's neighbours of the coarse optimum, per texel."""
     nr, nm, nf = shape[0], shape[1], shape[2]

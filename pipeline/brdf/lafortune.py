@@ -33,6 +33,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from ..jit import prange_only
+
 RHO_D_MAX = 1.0
 C_MAX = 4.0
 N_MIN = 1.0
@@ -204,7 +206,7 @@ def radiance_jacobian_row(p, c, dxy, dz, uz, out):
     return val * uz
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _eval_shared(p, u, v, times_uz, out):
     for s in prange(u.shape[0]):
         dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
@@ -214,7 +216,7 @@ def _eval_shared(p, u, v, times_uz, out):
             out[s, c] = brdf_value(p, c, dxy, dz) * w
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _eval_per_sample(p, u, v, times_uz, out):
     for s in prange(u.shape[0]):
         dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
@@ -224,7 +226,7 @@ def _eval_per_sample(p, u, v, times_uz, out):
             out[s, c] = brdf_value(p[s], c, dxy, dz) * w
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _jacobian_shared(p, u, v, out):
     for s in prange(u.shape[0]):
         dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data

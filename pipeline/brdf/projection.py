@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..jit import prange_only
 from . import fitting as ft
 from . import lafortune as lf
 
@@ -122,7 +123,7 @@ def nnls_normal(ata, atb, m, x, passive, z, w, a, b):
                     x[j] = 0.0
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _nnls_batch_kernel(ata, atb, out):
     n, m = atb.shape
     for i in prange(n):
@@ -209,7 +210,7 @@ def add_ridge(ata, atb, m, ridge, target) -> float:
     return trace
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, out, sse):
     """NNLS weights ``out`` (n_sel, B) and plain SSEs ``sse`` (n_sel, 2): [:, 0] with the NNLS
     weights, [:, 1] with weight 1 on basis slot 0 (the cluster BRDF) - both from plain normal
@@ -294,7 +295,7 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
             sse[li, 1] = max(rr - 2.0 * gr[0] + gram[0, 0], 0.0)
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, reference, ata_all, atb_all):
     """M-weighted normal equations ``ata_all (n_sel, B, B)``, ``atb_all (n_sel, B)`` per lumitexel
     (censored samples linearised at ``reference (C, B)``, see :func:`_censored_target`)."""
@@ -330,7 +331,7 @@ def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat,
                             ata_all[li, i, j] += q
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights, ridge, out):
     """NNLS per lumitexel on its normal equations plus its same-cluster neighbours' (weighted)."""
     n_sel, bmax = atb_all.shape
@@ -373,7 +374,7 @@ def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights
                 out[li, j] = x[j]
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
     """Plain SSE per lumitexel with its weights (column 0) and with the cluster BRDF alone (1)."""
     n_sel = sel.shape[0]
@@ -689,7 +690,7 @@ def _box_pool(values, cluster, texel, n_clusters, radius, passes=2):
     return out
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _prior_solve_kernel(ata_all, atb_all, cluster, nbasis, prior, ridge, held_from, held_sum, penalty, out):
     """NNLS per lumitexel with a ridge pulling its weights towards ``prior (L, B)``; ``ridge (B,)``
     per weight, relative (see :func:`ridge_nnls`); weights ``held_from:`` held to sum

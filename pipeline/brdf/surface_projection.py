@@ -263,17 +263,18 @@ class SurfacePyramid:
         """
         return [self.cluster_sum @ stack] + [blur @ (aggregate @ stack) for aggregate, blur, _, _ in self.levels]
 
-    def targets(self, pooled, cluster_prior, nbasis, ridge: float, fixed_peak: bool = True) -> np.ndarray:
+    def targets(self, pooled, cluster_prior, nbasis, ridge: float, fixed_peak: bool = True, rows=None) -> np.ndarray:
         """Pooled weights at every lumitexel, coarse to fine, each solve pulled to the one before.
 
         Parameters
         ----------
         pooled : from :meth:`pool`; cluster_prior : (C, B) each cluster's BRDF in its basis;
         ridge : relative ridge of every solve.
+        rows : (n,) int lumitexels to interpolate the finest level to; None = all.
 
         Returns
         -------
-        (L, B) float64
+        (L, B) float64 (``(n, B)`` with ``rows``)
         """
         weights = _solve_pooled(pooled[0], cluster_prior, np.arange(self.n_clusters), nbasis, ridge, fixed_peak)
         weights = weights[self.cluster]  # (L, B)
@@ -288,8 +289,8 @@ class SurfacePyramid:
                 prior = link @ weights
             weights = _solve_pooled(level_pooled, prior, voxel_cluster, nbasis, ridge, fixed_peak)
         if self.to_lumitexels is None:
-            return weights
-        return self.to_lumitexels @ weights
+            return weights if rows is None else weights[rows]
+        return (self.to_lumitexels if rows is None else self.to_lumitexels[rows]) @ weights
 
 
 def _solve_pooled(stack, prior, cluster, nbasis, ridge: float, fixed_peak: bool = True) -> np.ndarray:
@@ -402,7 +403,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     sse : (L,) float64, plain (RGB) SSE per lumitexel with its weights (uncensored samples).
     chosen : (G,) float64, the ridge used for each group.
     heldout_sse : float or None, the validation's SSE with the chosen ridges, every sample
-        predicted from the folds that do not hold it (None without validation).
+        predicted from the folds that do not hold it, scaled from the scored lumitexels'
+        samples (:func:`validation_rows`) to all (None without validation).
     """
     u, v, r = ft._arrays(u, v, r)
     basis = np.ascontiguousarray(basis, dtype=np.float64)
@@ -418,9 +420,12 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     # censored samples are linearised at each cluster's own BRDF (slot 0 here is a diffuse basis)
     ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, cluster_prior)
 
-    def weights_for(pooled_, ata_, atb_, value):
-        target = pyramid.targets(pooled_, cluster_prior, nbasis, value, fixed_peak)
-        return _own_solve(ata_, atb_, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak)
+    def weights_for(pooled_, ata_, atb_, value, rows=None):
+        """Weights of every lumitexel (or of ``rows``, whose ``ata_``/``atb_`` these are)."""
+        target = pyramid.targets(pooled_, cluster_prior, nbasis, value, fixed_peak, rows)
+        if rows is None:
+            return _own_solve(ata_, atb_, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak)
+        return _own_solve(ata_, atb_, cluster[rows], nbasis, target, prior_l[rows], fine_ridge, fixed_peak)
 
     # without shots to validate on (or a group the folds say nothing about): the candidate
     # nearest the projection's usual ridge
@@ -431,13 +436,13 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         if len(sample_shot) != offsets[-1] or folds < 2:
             raise ValueError(f"validation needs one shot per sample ({len(sample_shot)} for {offsets[-1]}) "
                              f"and at least 2 folds (got {folds})")
-        score = _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds,
+        score, coverage = _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds,
                                    intensity_weight, ata, atb, group_l, n_groups, candidates, pyramid, weights_for,
                                    cluster_prior)
         informative = score.max(axis=1) > score.min(axis=1)
         pick[informative] = np.argmin(score[informative], axis=1)
         if informative.any():  # else every sample sat in one fold: nothing was predicted
-            heldout_sse = float(score[np.arange(n_groups), pick].sum())
+            heldout_sse = float(score[np.arange(n_groups), pick].sum()) * coverage
     chosen = candidates[pick]
     weights = np.zeros(atb.shape)
     pooled = pyramid.pool(pj.stack_normal_equations(ata, atb))
@@ -448,9 +453,40 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     return weights.astype(np.float32), sse, chosen, heldout_sse
 
 
+#: Lumitexels per material group that score the validation's candidate ridges: a random
+#: subset (fixed seed) once a group has more. The held-out error of a ridge is a mean over
+#: texels, so its estimate from 16 k of them does not depend on the object's size, and
+#: neither does the validation's cost beyond one pass over the samples per fold (issue 19:
+#: at 2048² it took 45 % of the fit stage on all 4.6 M lumitexels).
+VALIDATION_LUMITEXELS = 16384
+
+
+def validation_rows(group_l, n_groups: int, limit: int = VALIDATION_LUMITEXELS, seed: int = 0) -> np.ndarray:
+    """Sorted lumitexel indices: every lumitexel of a group with at most ``limit``, else a
+    random ``limit`` of them (deterministic for a given ``seed``); (n,) int64."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for g in range(n_groups):
+        idx = np.flatnonzero(group_l == g)
+        if len(idx) > limit:
+            idx = rng.choice(idx, limit, replace=False)
+        rows.append(idx)
+    return np.sort(np.concatenate(rows)).astype(np.int64) if rows else np.zeros(0, np.int64)
+
+
+def _gather_samples(offsets, u, v, r, rows):
+    """The samples of lumitexels ``rows`` as arrays of their own: (offsets, u, v, r)."""
+    counts = offsets[rows + 1] - offsets[rows]
+    take = ft.sample_rows(offsets, rows)
+    sub_offsets = ft._offsets(np.concatenate([[0], np.cumsum(counts)]))
+    return (sub_offsets, *ft._arrays(u[take], v[take], r[take]))
+
+
 def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds, intensity_weight,
                        ata, atb, group_l, n_groups, candidates, pyramid, weights_for, reference) -> np.ndarray:
-    """Held-out SSE per group and candidate ridge, ``(G, n_candidates)``, over shot folds.
+    """Held-out SSE per group and candidate ridge, ``(G, n_candidates)``, over shot folds, on
+    the lumitexels of :func:`validation_rows` (all of them in a group of at most
+    :data:`VALIDATION_LUMITEXELS`).
 
     Each fold's samples (shots with ``shot % folds == f``) are removed from the normal
     equations (subtracted: the equations are sums over samples), the weights solved with each
@@ -458,8 +494,15 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
     (Exact also with censored samples: whether one enters the equations depends on it and the
     cluster BRDF only.) The training equations overwrite the fold's in place: one extra
     ``(L, B, B)`` array, not three.
+
+    Returns
+    -------
+    score : (G, n_candidates) float64; coverage : float, held-out (uncensored) samples over
+        those scored (1 when every lumitexel is scored).
     """
     score = np.zeros((n_groups, len(candidates)))
+    rows = validation_rows(group_l, n_groups)
+    held_total, held_scored = 0, 0
     for fold in range(folds):
         held = (sample_shot % folds) == fold
         if not held.any() or held.all():
@@ -471,8 +514,12 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
         np.subtract(ata, ata_t, out=ata_t)  # training = all - held out
         np.subtract(atb, atb_t, out=atb_t)
         pooled_t = pyramid.pool(pj.stack_normal_equations(ata_t, atb_t))
+        scored = _gather_samples(held_offsets, held_u, held_v, held_r, rows)
+        held_total += ft.uncensored_count(held_offsets, held_r)
+        held_scored += ft.uncensored_count(scored[0], scored[3])
+        ata_rows, atb_rows = ata_t[rows], atb_t[rows]
         for j, value in enumerate(candidates):
-            weights = weights_for(pooled_t, ata_t, atb_t, value)
-            sse = pj.lumitexel_sse(basis, nbasis, cluster, held_offsets, held_u, held_v, held_r, weights)[:, 0]
-            score[:, j] += np.bincount(group_l, weights=sse, minlength=n_groups)
-    return score
+            weights = weights_for(pooled_t, ata_rows, atb_rows, value, rows)
+            sse = pj.lumitexel_sse(basis, nbasis, cluster[rows], *scored, weights)[:, 0]
+            score[:, j] += np.bincount(group_l[rows], weights=sse, minlength=n_groups)
+    return score, held_total / max(held_scored, 1)

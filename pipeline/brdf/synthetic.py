@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from ..jit import prange_only
 from . import lafortune as lf
 
 
@@ -65,7 +66,7 @@ class SyntheticLumitexels:
     """(M, 3, P) float64 material BRDFs before variation."""
 
 
-@njit(parallel=True, cache=True, fastmath=False)
+@njit(parallel=prange_only(), cache=True, fastmath=False)
 def _render(params, offsets, u, v, out):
     """out[s] = f_r u_z of the lumitexel owning s, for per-lumitexel params (L, 3, P) f8."""
     for lum in prange(offsets.shape[0] - 1):

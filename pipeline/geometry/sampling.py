@@ -16,6 +16,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from ..jit import prange_only
 from .. import conventions
 
 
@@ -67,7 +68,7 @@ def depth_buffer(vertices: np.ndarray, faces: np.ndarray, camera) -> np.ndarray:
     return out
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=prange_only(), cache=True)
 def _same_surface(zbuf, pixels, depth, tolerance, out):
     height, width = zbuf.shape
     for i in prange(pixels.shape[0]):

@@ -42,6 +42,7 @@ import numpy as np
 from numba import njit, prange
 from pxr import Sdf, UsdGeom, Vt
 
+from ..jit import prange_only
 from .. import conventions, usdio
 from ..geometry import atlas as atlases
 from ..geometry.mesh import face_normals, interpolate, load_mesh
@@ -138,7 +139,7 @@ class Config:
 
 
 # --------------------------------------------------------------------------- image lookups
-@njit(parallel=True, cache=True)
+@njit(parallel=prange_only(), cache=True)
 def _bilinear(image, clipped, pixels, footprint, out, status):
     height, width = clipped.shape
     for i in prange(pixels.shape[0]):
@@ -237,7 +238,7 @@ class Surface:
         return len(self.position)
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=prange_only(), cache=True)
 def _view_facing(position, frame, eye, view):
     """Local view directions ``view (n, 3)`` (frame rows times the unit vector to the eye)."""
     for i in prange(position.shape[0]):
@@ -248,7 +249,7 @@ def _view_facing(position, frame, eye, view):
             view[i, k] = frame[i, k, 0] * dx + frame[i, k, 1] * dy + frame[i, k, 2] * dz
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=prange_only(), cache=True)
 def _to_local_indexed(frame, index, vectors, out):
     """``out[j] = frame[index[j]] @ vectors[j]``: world vectors into the frames of a subset."""
     for j in prange(index.shape[0]):

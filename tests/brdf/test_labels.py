@@ -67,7 +67,7 @@ def test_coherent_labels_refit_recovers_both_twins_from_a_merged_start():
 
 def test_lobe_probed_marks_only_lumitexels_with_a_sample_in_the_lobe():
     data, _ = _twins(seed=2)
-    probed = lb.lobe_probed(np.stack([ENAMEL, MATTE]), data.offsets, data.u, data.v, chunk=97)
+    probed = lb.lobe_probed(np.stack([ENAMEL, MATTE]), data.offsets, data.u, data.v)
     # by hand: a sample probes the enamel lobe where the lobe is at least its diffuse value
     lobe = (np.clip(-data.u[:, 0] * data.v[:, 0] - data.u[:, 1] * data.v[:, 1] + data.u[:, 2] * data.v[:, 2],
                     0, None) ** 60.0) * 3
@@ -110,3 +110,31 @@ def test_coarse_graph_keeps_the_potts_energy_of_labels_constant_per_cell():
     fine_cut = weights[fine[edges[:, 0]] != fine[edges[:, 1]]].sum()
     coarse_cut = cell_weights[cell_label[cell_edges[:, 0]] != cell_label[cell_edges[:, 1]]].sum()
     assert coarse_cut == pytest.approx(fine_cut)
+
+
+def test_label_terms_equal_one_pass_per_lobe_width_and_censoring():
+    """The fused kernel (one log shared by the widths, evidence in the same pass) against the
+    passes it replaced: :func:`fitting.free_diffuse_errors` once per lobe width, the lobe-free
+    candidate at its own width only, censored samples one-sided."""
+    from pipeline.brdf import fitting as ft
+    from pipeline.brdf import lafortune as lf
+
+    data, _ = _twins(seed=4)
+    censored = np.zeros(len(data.u), bool)
+    censored[::37] = True
+    r = ft.with_censored(data.r, censored)
+    wide = ENAMEL.copy()
+    wide[:, 3] = 9000.0  # x sqrt(2) leaves the exponent range: clipped to N_MAX
+    candidates = np.stack([ENAMEL, wide, MATTE * [1, 0, 0, 1]])  # the last one lobe-free
+    unary, probed = lb.label_terms(candidates, data.offsets, data.u, data.v, r)
+    counts = np.diff(data.offsets)[:, None]
+    expected = np.full(unary.shape, np.inf)
+    for width in lb.LOBE_WIDTH_SCALES:
+        rows = [0, 1] if width != 1.0 else [0, 1, 2]
+        scaled = candidates[rows].copy()
+        scaled[:, :, 3::3] = np.clip(scaled[:, :, 3::3] * width, lf.N_MIN, lf.N_MAX)
+        mean = ft.free_diffuse_errors(scaled, data.offsets, data.u, data.v, r, *lb.DIFFUSE_RANGE)
+        expected[:, rows] = np.minimum(expected[:, rows], mean.astype(np.float64) * counts)
+    np.testing.assert_allclose(unary, expected, rtol=1e-6, atol=1e-12)
+    assert np.array_equal(probed[:, 0], lb.lobe_probed(candidates[:1], data.offsets, data.u, data.v)[:, 0])
+    assert not probed[:, 2].any()

@@ -206,3 +206,14 @@ def test_clipped_highlights_do_not_pull_the_surface_projection_down():
                                          sigma=0.004, ridge=0.01, levels=(4.0, 2.0, 1.0, 0.5), fixed_peak=False)
         peak[name] = np.median(weights[seen, 3:].sum(axis=1))
     assert abs(peak["clipped"] / peak["full"] - 1.0) < 0.02, peak
+
+
+def test_validation_rows_bound_every_group_and_repeat():
+    from pipeline.brdf import surface_projection as sp
+
+    group = np.repeat([0, 1, 2], [50, 5000, 300])
+    rows = sp.validation_rows(group, 3, limit=400, seed=0)
+    assert np.array_equal(rows, np.sort(rows)) and len(np.unique(rows)) == len(rows)
+    per_group = np.bincount(group[rows], minlength=3)
+    assert list(per_group) == [50, 400, 300]  # small groups whole, the large one capped
+    assert np.array_equal(rows, sp.validation_rows(group, 3, limit=400, seed=0))  # same input, same rows

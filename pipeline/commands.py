@@ -146,15 +146,11 @@ def _synth(args) -> int:
 def _precompile(args) -> int:
     from .precompile import precompile
 
-    seconds = precompile()
-    print(f"compiled the fit's kernels in {seconds:.1f} s (cache: {cache_folder()})")
-    return 0
-
-
-def cache_folder() -> str:
     from ._numba_cache import cache_root
 
-    return str(cache_root())
+    seconds = precompile()
+    print(f"compiled the fit's kernels in {seconds:.1f} s (cache: {cache_root()})")
+    return 0
 
 
 # --------------------------------------------------------------------------- demo

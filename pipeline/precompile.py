@@ -33,7 +33,7 @@ def _synthetic_capture(seed: int = 0):
     return data, position, sample_shot, censored
 
 
-def precompile(progress=None) -> float:
+def precompile() -> float:
     """Run the fit on synthetic lumitexels in every mode the stage uses; seconds taken."""
     from .brdf import fitting as ft
     from .brdf.materials import MaterialFitConfig, fit_materials
@@ -42,8 +42,6 @@ def precompile(progress=None) -> float:
     data, position, sample_shot, censored = _synthetic_capture()
     arrays = [ft.readonly(np.ascontiguousarray(a)) for a in (data.offsets, data.u, data.v, data.r)]
     configs = [MaterialFitConfig(), MaterialFitConfig(projection="texture", materials=2, lobes=2, coherent_labels=False)]
-    for index, config in enumerate(configs):
-        if progress is not None:
-            progress(index / len(configs))
+    for config in configs:
         fit_materials(*arrays, data.texel, config, position=position, censored=censored, sample_shot=sample_shot)
     return time.perf_counter() - start

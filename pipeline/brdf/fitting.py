@@ -116,34 +116,13 @@ def sample_rows(offsets: np.ndarray, sel: np.ndarray) -> np.ndarray:
 # site through its generic broadcasting machinery, which cost ~8 of the 9 s of compiling
 # ``_combo_kernel`` (issue 19, cold start); the loops compile in milliseconds and run as fast.
 @njit(cache=True, fastmath=False)
-def _sum_blocks3(acc):
-    """acc (nb, m, n, p) summed over blocks in block order (deterministic), (m, n, p)."""
-    out = np.zeros(acc.shape[1:])
+def _sum_blocks(acc):
+    """acc (nb, n) summed over blocks in block order (deterministic), (n,) float64. The
+    kernels pass their per-block partial sums as a 2-D view: ``acc.reshape((nb, -1))``."""
+    out = np.zeros(acc.shape[1])
     for b in range(acc.shape[0]):
         for i in range(acc.shape[1]):
-            for j in range(acc.shape[2]):
-                for k in range(acc.shape[3]):
-                    out[i, j, k] += acc[b, i, j, k]
-    return out
-
-
-@njit(cache=True, fastmath=False)
-def _sum_blocks1(acc):
-    """acc (nb,) summed in block order."""
-    out = 0.0
-    for b in range(acc.shape[0]):
-        out += acc[b]
-    return out
-
-
-@njit(cache=True, fastmath=False)
-def _sum_blocks2(acc):
-    """acc (nb, m, n) summed over blocks in block order (deterministic), (m, n)."""
-    out = np.zeros(acc.shape[1:])
-    for b in range(acc.shape[0]):
-        for i in range(acc.shape[1]):
-            for j in range(acc.shape[2]):
-                out[i, j] += acc[b, i, j]
+            out[i] += acc[b, i]
     return out
 
 
@@ -194,8 +173,7 @@ def _combo_block(params, t, sel, offsets, u, v, r, mat, want_grad, lo, hi, g):
     for li in range(lo, hi):
         lum = sel[li]
         for s in range(offsets[lum], offsets[lum + 1]):
-            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-            dz = float(u[s, 2]) * v[s, 2]
+            dxy, dz = lf.direction_terms(u, v, s)
             uz = u[s, 2]
             res[0] = -r[s, 0]
             res[1] = -r[s, 1]
@@ -243,7 +221,7 @@ def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
     for b in prange(nb):
         acc_e[b], acc_n[b] = _combo_block(params, t, sel, offsets, u, v, r, mat, want_grad,
                                           b * n_sel // nb, (b + 1) * n_sel // nb, acc_g[b])
-    return _sum_blocks1(acc_e), _sum_blocks3(acc_g), _sum_blocks1(acc_n)
+    return acc_e.sum(), _sum_blocks(acc_g.reshape((nb, -1))).reshape((m, 3, p)), acc_n.sum()
 
 
 @njit(parallel=prange_only(), cache=True, fastmath=False)
@@ -256,8 +234,7 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
         for k in range(nk):
             e = 0.0
             for s in range(a, b):
-                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-                dz = float(u[s, 2]) * v[s, 2]
+                dxy, dz = lf.direction_terms(u, v, s)
                 d0 = lf.brdf_value(params[k], 0, dxy, dz) * u[s, 2] - r[s, 0]
                 d1 = lf.brdf_value(params[k], 1, dxy, dz) * u[s, 2] - r[s, 1]
                 d2 = lf.brdf_value(params[k], 2, dxy, dz) * u[s, 2] - r[s, 2]
@@ -269,44 +246,92 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
             out[li, k] = e / (b - a) if b > a else 0.0
 
 
-@njit(parallel=prange_only(), cache=True, fastmath=False)
-def _free_diffuse_error_kernel(params, sel, offsets, u, v, r, mat, lo, hi, out):
-    """out[li, k]: mean of Delta^T M Delta for BRDF k with its diffuse term times the best
-    factor in [lo, hi] for lumitexel sel[li] (exact: the error is quadratic in the factor)."""
-    nk = params.shape[0]
-    for li in prange(sel.shape[0]):
-        lum = sel[li]
-        a, b = offsets[lum], offsets[lum + 1]
-        for k in range(nk):
-            aa, bb, gg, fixed = 0.0, 0.0, 0.0, 0.0
-            for s in range(a, b):
-                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]
-                dz = float(u[s, 2]) * v[s, 2]
-                uz = float(u[s, 2])
-                # diffuse part x0..x2 and the rest of the residual q0..q2 (scalars: no
-                # allocation per sample in the parallel loop)
-                x0, x1, x2 = params[k, 0, 0] * uz, params[k, 1, 0] * uz, params[k, 2, 0] * uz
-                q0 = lf.brdf_value(params[k], 0, dxy, dz) * uz - x0 - r[s, 0]
-                q1 = lf.brdf_value(params[k], 1, dxy, dz) * uz - x1 - r[s, 1]
-                q2 = lf.brdf_value(params[k], 2, dxy, dz) * uz - x2 - r[s, 2]
-                if _censored(r, s):  # one-sided, at the fitted diffuse (factor 1)
-                    d0, d1, d2 = min(x0 + q0, 0.0), min(x1 + q1, 0.0), min(x2 + q2, 0.0)
-                    fixed += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
-                              + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
-                              + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
-                    continue
+@njit(cache=True, fastmath=False)
+def _width_terms_one(params, scaled, exponents, sel, offsets, u, v, r, mat, factor_lo, factor_hi, li, out, probed):
+    """:func:`_width_terms_kernel` for the one lumitexel ``sel[li]``."""
+    n_cand = params.shape[0]
+    n_widths = exponents.shape[1]
+    k_lobes = (params.shape[2] - 1) // 3
+    bb = np.zeros(n_widths)
+    gg = np.zeros(n_widths)
+    fixed = np.zeros(n_widths)
+    q = np.zeros((n_widths, 3))
+    lum = sel[li]
+    a, b = offsets[lum], offsets[lum + 1]
+    for k in range(n_cand):
+        widths = n_widths if scaled[k] else 1
+        diffuse = max(params[k, 0, 0], 0.0) + max(params[k, 1, 0], 0.0) + max(params[k, 2, 0], 0.0)
+        threshold = max(diffuse, 1e-12)
+        hit = False
+        aa = 0.0
+        for w in range(widths):
+            bb[w] = 0.0
+            gg[w] = 0.0
+            fixed[w] = 0.0
+        for s in range(a, b):
+            dxy, dz = lf.direction_terms(u, v, s)
+            uz = float(u[s, 2])
+            x0, x1, x2 = params[k, 0, 0] * uz, params[k, 1, 0] * uz, params[k, 2, 0] * uz
+            lobe_sum = 0.0  # sum over channels and lobes at the candidate's own widths
+            for w in range(widths):
+                q[w, 0] = -r[s, 0]
+                q[w, 1] = -r[s, 1]
+                q[w, 2] = -r[s, 2]
+            for c in range(3):
+                for i in range(k_lobes):
+                    base = params[k, c, 1 + 3 * i] * dxy + params[k, c, 2 + 3 * i] * dz
+                    if base <= 0.0:
+                        continue
+                    log_base = math.log(base)  # one log for every width
+                    for w in range(widths):
+                        e = exponents[k, w, c, i] * log_base
+                        t = math.exp(min(e, lf._LOG_CLAMP))
+                        q[w, c] += t * uz
+                        if w == 0:
+                            lobe_sum += t
+            if lobe_sum >= threshold:
+                hit = True
+            cens = _censored(r, s)
+            if not cens:
                 mx0 = mat[0, 0] * x0 + mat[0, 1] * x1 + mat[0, 2] * x2
                 mx1 = mat[1, 0] * x0 + mat[1, 1] * x1 + mat[1, 2] * x2
                 mx2 = mat[2, 0] * x0 + mat[2, 1] * x1 + mat[2, 2] * x2
                 aa += x0 * mx0 + x1 * mx1 + x2 * mx2
-                bb += q0 * mx0 + q1 * mx1 + q2 * mx2  # M symmetric: x^T M q = q^T (M x)
-                gg += (q0 * (mat[0, 0] * q0 + mat[0, 1] * q1 + mat[0, 2] * q2)
-                       + q1 * (mat[1, 0] * q0 + mat[1, 1] * q1 + mat[1, 2] * q2)
-                       + q2 * (mat[2, 0] * q0 + mat[2, 1] * q1 + mat[2, 2] * q2))
-            factor = -bb / aa if aa > 0.0 else 1.0
-            factor = min(max(factor, lo), hi)
-            e = factor * factor * aa + 2.0 * factor * bb + gg + fixed
-            out[li, k] = max(e, 0.0) / (b - a) if b > a else 0.0
+            for w in range(widths):
+                q0, q1, q2 = q[w, 0], q[w, 1], q[w, 2]
+                if cens:  # one-sided, at the fitted diffuse (factor 1)
+                    d0, d1, d2 = min(x0 + q0, 0.0), min(x1 + q1, 0.0), min(x2 + q2, 0.0)
+                    fixed[w] += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
+                                 + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
+                                 + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
+                    continue
+                bb[w] += q0 * mx0 + q1 * mx1 + q2 * mx2  # M symmetric: x^T M q = q^T (M x)
+                gg[w] += (q0 * (mat[0, 0] * q0 + mat[0, 1] * q1 + mat[0, 2] * q2)
+                          + q1 * (mat[1, 0] * q0 + mat[1, 1] * q1 + mat[1, 2] * q2)
+                          + q2 * (mat[2, 0] * q0 + mat[2, 1] * q1 + mat[2, 2] * q2))
+        best = np.inf
+        for w in range(widths):
+            factor = -bb[w] / aa if aa > 0.0 else 1.0
+            factor = min(max(factor, factor_lo), factor_hi)
+            e = factor * factor * aa + 2.0 * factor * bb[w] + gg[w] + fixed[w]
+            best = min(best, max(e, 0.0))
+        out[li, k] = best
+        probed[li, k] = hit
+
+
+@njit(parallel=prange_only(), cache=True, fastmath=False)
+def _width_terms_kernel(params, scaled, exponents, sel, offsets, u, v, r, mat, factor_lo, factor_hi, out, probed):
+    """Free-diffuse errors and lobe evidence of every (lumitexel, BRDF) in one pass over the samples.
+
+    out[li, k]: the summed Delta^T M Delta of lumitexel sel[li] under BRDF k with its diffuse
+    term times the best factor in [factor_lo, factor_hi] (exact: the error is quadratic in the
+    factor) and its lobe exponents the best of ``exponents[k, w]`` (C, W, 3, K), width 0 the
+    BRDF's own (only width 0 where ``scaled[k]`` is false); censored samples count one-sided at
+    factor 1. probed[li, k]: some sample's lobe value (summed over channels and lobes, own
+    widths) is at least k's diffuse value. The lobe base's log is shared by the widths (one
+    log and W exps per lobe, where a pass per width took W of each)."""
+    for li in prange(sel.shape[0]):
+        _width_terms_one(params, scaled, exponents, sel, offsets, u, v, r, mat, factor_lo, factor_hi, li, out, probed)
 
 
 @njit(cache=True, fastmath=False)
@@ -321,8 +346,7 @@ def _gn_block(params, sel, offsets, u, v, r, mat, lo, hi, h, grads):
     for li in range(lo, hi):
         lum = sel[li]
         for s in range(offsets[lum], offsets[lum + 1]):
-            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-            dz = float(u[s, 2]) * v[s, 2]
+            dxy, dz = lf.direction_terms(u, v, s)
             for c in range(3):
                 res[c] = lf.radiance_jacobian_row(params, c, dxy, dz, u[s, 2], jac[c]) - r[s, c]
             if _censored(r, s):
@@ -359,7 +383,7 @@ def _gn_kernel(params, sel, offsets, u, v, r, mat):
     for b in prange(nb):
         acc_e[b], acc_n[b] = _gn_block(params, sel, offsets, u, v, r, mat, b * n_sel // nb,
                                        (b + 1) * n_sel // nb, acc_h[b], grads)
-    return _sum_blocks2(acc_h), grads, _sum_blocks1(acc_e), _sum_blocks1(acc_n)
+    return _sum_blocks(acc_h.reshape((nb, -1))).reshape((q, q)), grads, acc_e.sum(), acc_n.sum()
 
 
 # --------------------------------------------------------------------------- python wrappers
@@ -508,7 +532,7 @@ def _per_lumitexel(kernel, params, offsets, u, v, r, sel, intensity_weight, chun
 
 
 def free_diffuse_errors(params, offsets, u, v, r, lo: float, hi: float, sel=None,
-                        intensity_weight=DEFAULT_INTENSITY_WEIGHT, chunk: int = 1 << 20) -> np.ndarray:
+                        intensity_weight=DEFAULT_INTENSITY_WEIGHT) -> np.ndarray:
     """:func:`lumitexel_errors` with each BRDF's diffuse term scaled by the factor in
     ``[lo, hi]`` that fits each lumitexel best (albedo varies inside a material).
 
@@ -518,10 +542,45 @@ def free_diffuse_errors(params, offsets, u, v, r, lo: float, hi: float, sel=None
 
     Returns
     -------
-    errors : (n_sel, C) float32
+    errors : (n_sel, C) float32, means over each lumitexel's samples (0 without samples)
     """
-    return _per_lumitexel(_free_diffuse_error_kernel, params, offsets, u, v, r, sel, intensity_weight, chunk,
-                          float(lo), float(hi))
+    total, _ = width_terms(params, offsets, u, v, r, lo, hi, sel=sel, intensity_weight=intensity_weight)
+    counts = np.diff(offsets)[_sel(offsets, sel)]
+    return (total / np.maximum(counts, 1)[:, None]).astype(np.float32)
+
+
+def width_terms(params, offsets, u, v, r, lo: float, hi: float, width_scales=(1.0,), scaled=None, sel=None,
+                intensity_weight=DEFAULT_INTENSITY_WEIGHT):
+    """Summed free-diffuse errors over lobe widths, and lobe evidence, of every lumitexel and BRDF.
+
+    Parameters
+    ----------
+    params : (C, 3, P) float; offsets, u, v, r : the samples (``r`` may carry the censoring column).
+    lo, hi : range of the diffuse factor (see :func:`free_diffuse_errors`).
+    width_scales : factors of the lobe exponents tried (clipped to the exponent range); 1 (the
+        BRDF's own) is always tried.
+    scaled : (C,) bool, which BRDFs try the other widths (None: all).
+    sel : (n_sel,) int64 lumitexels, None = all.
+
+    Returns
+    -------
+    total : (n_sel, C) float64, the least over factor and width of the summed weighted error;
+    probed : (n_sel, C) bool, a sample of the lumitexel has a lobe value (over channels and
+        lobes, own widths) of at least the BRDF's diffuse value.
+    """
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    p = np.ascontiguousarray(params, dtype=np.float64)
+    scales = (1.0,) + tuple(x for x in width_scales if x != 1.0)  # the own width first
+    exponents = np.stack([p[:, :, 3::3] if x == 1.0 else np.clip(p[:, :, 3::3] * x, lf.N_MIN, lf.N_MAX)
+                          for x in scales], axis=1)  # (C, W, 3, K)
+    scaled = np.ones(len(p), np.bool_) if scaled is None else np.ascontiguousarray(scaled, np.bool_)
+    total = np.zeros((len(sel), len(p)))
+    probed = np.zeros((len(sel), len(p)), np.bool_)
+    with threads_for(sample_count(offsets, sel) * len(p)):
+        _width_terms_kernel(p, scaled, np.ascontiguousarray(exponents), sel, offsets, u, v, r,
+                            error_matrix(intensity_weight), float(lo), float(hi), total, probed)
+    return total, probed
 
 
 def parameter_covariance(params, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT):
@@ -978,8 +1037,7 @@ def _assigned_kernel(basis, weights, cluster, sel, offsets, u, v, r, mat, out):
         for s in range(offsets[lum], offsets[lum + 1]):
             if _censored(r, s):  # the RMS figures are over uncensored samples
                 continue
-            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-            dz = float(u[s, 2]) * v[s, 2]
+            dxy, dz = lf.direction_terms(u, v, s)
             d0 = -float(r[s, 0])
             d1 = -float(r[s, 1])
             d2 = -float(r[s, 2])
@@ -1042,8 +1100,7 @@ def _combo_gn_block(params, t, sel, offsets, u, v, r, mat, lo, hi, acc):
     for li in range(lo, hi):
         lum = sel[li]
         for s in range(offsets[lum], offsets[lum + 1]):
-            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-            dz = float(u[s, 2]) * v[s, 2]
+            dxy, dz = lf.direction_terms(u, v, s)
             for c in range(3):
                 for i in range(nq):
                     row[c, i] = 0.0
@@ -1095,7 +1152,7 @@ def _combo_gn_kernel(params, t, sel, offsets, u, v, r, mat):
     acc = np.zeros((nb, nq, nq))
     for b in prange(nb):
         _combo_gn_block(params, t, sel, offsets, u, v, r, mat, b * n_sel // nb, (b + 1) * n_sel // nb, acc[b])
-    return _sum_blocks2(acc)
+    return _sum_blocks(acc.reshape((nb, -1))).reshape((nq, nq))
 
 
 def combo_hessian(params, t, offsets, u, v, r, sel, intensity_weight=DEFAULT_INTENSITY_WEIGHT):

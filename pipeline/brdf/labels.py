@@ -41,12 +41,8 @@ at any exposure and sample count.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
-from numba import njit, prange
 
-from ..jit import prange_only
 from . import fitting as ft
 from . import lafortune as lf
 from . import plausibility as pl
@@ -99,93 +95,6 @@ def surface_graph(position: np.ndarray, neighbours: int = 6) -> tuple[np.ndarray
     return pairs.astype(np.int32), np.exp(-0.5 * (length / scale) ** 2)
 
 
-@njit(cache=True, fastmath=False)
-def _label_terms_block(params, scaled, exponents, sel, offsets, u, v, r, mat, lo, hi, li, out, probed):
-    """:func:`_label_terms_kernel` for the one lumitexel ``sel[li]``."""
-    n_cand = params.shape[0]
-    n_widths = exponents.shape[1]
-    k_lobes = (params.shape[2] - 1) // 3
-    bb = np.zeros(n_widths)
-    gg = np.zeros(n_widths)
-    fixed = np.zeros(n_widths)
-    q = np.zeros((n_widths, 3))
-    lum = sel[li]
-    a, b = offsets[lum], offsets[lum + 1]
-    for k in range(n_cand):
-        widths = n_widths if scaled[k] else 1
-        diffuse = max(params[k, 0, 0], 0.0) + max(params[k, 1, 0], 0.0) + max(params[k, 2, 0], 0.0)
-        threshold = max(diffuse, 1e-12)
-        hit = False
-        aa = 0.0
-        for w in range(widths):
-            bb[w] = 0.0
-            gg[w] = 0.0
-            fixed[w] = 0.0
-        for s in range(a, b):
-            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]
-            dz = float(u[s, 2]) * v[s, 2]
-            uz = float(u[s, 2])
-            x0, x1, x2 = params[k, 0, 0] * uz, params[k, 1, 0] * uz, params[k, 2, 0] * uz
-            lobe_sum = 0.0  # sum over channels and lobes at the candidate's own widths
-            for w in range(widths):
-                q[w, 0] = -r[s, 0]
-                q[w, 1] = -r[s, 1]
-                q[w, 2] = -r[s, 2]
-            for c in range(3):
-                for i in range(k_lobes):
-                    base = params[k, c, 1 + 3 * i] * dxy + params[k, c, 2 + 3 * i] * dz
-                    if base <= 0.0:
-                        continue
-                    log_base = math.log(base)  # one log for every width
-                    for w in range(widths):
-                        e = exponents[k, w, c, i] * log_base
-                        t = math.exp(min(e, lf._LOG_CLAMP))
-                        q[w, c] += t * uz
-                        if w == 0:
-                            lobe_sum += t
-            if lobe_sum >= threshold:
-                hit = True
-            cens = ft._censored(r, s)
-            if not cens:
-                mx0 = mat[0, 0] * x0 + mat[0, 1] * x1 + mat[0, 2] * x2
-                mx1 = mat[1, 0] * x0 + mat[1, 1] * x1 + mat[1, 2] * x2
-                mx2 = mat[2, 0] * x0 + mat[2, 1] * x1 + mat[2, 2] * x2
-                aa += x0 * mx0 + x1 * mx1 + x2 * mx2
-            for w in range(widths):
-                q0, q1, q2 = q[w, 0], q[w, 1], q[w, 2]
-                if cens:  # one-sided, at the fitted diffuse (factor 1)
-                    d0, d1, d2 = min(x0 + q0, 0.0), min(x1 + q1, 0.0), min(x2 + q2, 0.0)
-                    fixed[w] += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
-                                 + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
-                                 + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
-                    continue
-                bb[w] += q0 * mx0 + q1 * mx1 + q2 * mx2  # M symmetric: x^T M q = q^T (M x)
-                gg[w] += (q0 * (mat[0, 0] * q0 + mat[0, 1] * q1 + mat[0, 2] * q2)
-                          + q1 * (mat[1, 0] * q0 + mat[1, 1] * q1 + mat[1, 2] * q2)
-                          + q2 * (mat[2, 0] * q0 + mat[2, 1] * q1 + mat[2, 2] * q2))
-        best = np.inf
-        for w in range(widths):
-            factor = -bb[w] / aa if aa > 0.0 else 1.0
-            factor = min(max(factor, lo), hi)
-            e = factor * factor * aa + 2.0 * factor * bb[w] + gg[w] + fixed[w]
-            best = min(best, max(e, 0.0))
-        out[li, k] = best
-        probed[li, k] = hit
-
-
-@njit(parallel=prange_only(), cache=True, fastmath=False)
-def _label_terms_kernel(params, scaled, exponents, sel, offsets, u, v, r, mat, lo, hi, out, probed):
-    """Data terms and lobe evidence of every (lumitexel, candidate) in one pass over the samples.
-
-    out[li, k]: the summed error of :func:`data_terms` (best diffuse factor in [lo, hi], best of
-    the widths ``exponents[k, w]`` (C, W, 3, K), width 0 the candidate's own; only width 0 where
-    ``scaled[k]`` is false); probed[li, k]: :func:`lobe_probed`'s test at the own widths. The
-    lobe base's log is shared by the widths (one log and W exps per lobe, where a pass per
-    width took W of each)."""
-    for li in prange(sel.shape[0]):
-        _label_terms_block(params, scaled, exponents, sel, offsets, u, v, r, mat, lo, hi, li, out, probed)
-
-
 def label_terms(params, offsets, u, v, r, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT):
     """``D_i(c)`` of every lumitexel and candidate, and whether its samples probe each lobe.
 
@@ -206,21 +115,10 @@ def label_terms(params, offsets, u, v, r, intensity_weight: float = ft.DEFAULT_I
         Requiring half the peak instead left too few matte texels with evidence: gourd red
         matte purity 0.36 against 0.89, measured while these labels were built.)
     """
-    params = np.ascontiguousarray(params, dtype=np.float64)
-    u, v, r = ft._arrays(u, v, r)
-    offsets = ft._offsets(offsets)
-    n_lum = len(offsets) - 1
-    scales = (1.0,) + tuple(x for x in LOBE_WIDTH_SCALES if x != 1.0)  # own width first
-    exponents = np.stack([np.clip(params[:, :, 3::3] * x, lf.N_MIN, lf.N_MAX) if x != 1.0 else params[:, :, 3::3]
-                          for x in scales], axis=1)  # (C, W, 3, K)
-    scaled = pl.lobe_peaks(params)[1] > 0  # a lobe-free BRDF has no width
-    unary = np.zeros((n_lum, len(params)))
-    probed = np.zeros((n_lum, len(params)), np.bool_)
-    sel = np.arange(n_lum, dtype=np.int64)
-    with ft.threads_for(int(offsets[-1]) * len(params)):
-        _label_terms_kernel(params, scaled, np.ascontiguousarray(exponents), sel, offsets, u, v, r,
-                            ft.error_matrix(intensity_weight), *DIFFUSE_RANGE, unary, probed)
-    return unary, probed
+    params = np.asarray(params, dtype=np.float64)
+    return ft.width_terms(params, offsets, u, v, r, *DIFFUSE_RANGE, width_scales=LOBE_WIDTH_SCALES,
+                          scaled=pl.lobe_peaks(params)[1] > 0,  # a lobe-free BRDF has no width
+                          intensity_weight=intensity_weight)
 
 
 def data_terms(params, offsets, u, v, r, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT) -> np.ndarray:

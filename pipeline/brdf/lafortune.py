@@ -172,6 +172,13 @@ def _lobe_power(b, n):
 
 
 @njit(cache=True, fastmath=False)
+def direction_terms(u, v, s):
+    """What eq. 2 needs of sample ``s``'s directions ``u, v (S, 3)``: ``(ux vx + uy vy, uz vz)``,
+    in float64 even for float32 data (one home for the kernels' dot products)."""
+    return float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1], float(u[s, 2]) * v[s, 2]
+
+
+@njit(cache=True, fastmath=False)
 def brdf_value(p, c, dxy, dz):
     """f_r of channel ``c`` of one BRDF ``p`` (3, P) given ``dxy = ux vx + uy vy``, ``dz = uz vz``."""
     k = (p.shape[1] - 1) // 3
@@ -209,8 +216,7 @@ def radiance_jacobian_row(p, c, dxy, dz, uz, out):
 @njit(parallel=prange_only(), cache=True, fastmath=False)
 def _eval_shared(p, u, v, times_uz, out):
     for s in prange(u.shape[0]):
-        dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-        dz = float(u[s, 2]) * v[s, 2]
+        dxy, dz = direction_terms(u, v, s)
         w = u[s, 2] if times_uz else 1.0
         for c in range(3):
             out[s, c] = brdf_value(p, c, dxy, dz) * w
@@ -219,8 +225,7 @@ def _eval_shared(p, u, v, times_uz, out):
 @njit(parallel=prange_only(), cache=True, fastmath=False)
 def _eval_per_sample(p, u, v, times_uz, out):
     for s in prange(u.shape[0]):
-        dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-        dz = float(u[s, 2]) * v[s, 2]
+        dxy, dz = direction_terms(u, v, s)
         w = u[s, 2] if times_uz else 1.0
         for c in range(3):
             out[s, c] = brdf_value(p[s], c, dxy, dz) * w
@@ -229,8 +234,7 @@ def _eval_per_sample(p, u, v, times_uz, out):
 @njit(parallel=prange_only(), cache=True, fastmath=False)
 def _jacobian_shared(p, u, v, out):
     for s in prange(u.shape[0]):
-        dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-        dz = float(u[s, 2]) * v[s, 2]
+        dxy, dz = direction_terms(u, v, s)
         for c in range(3):
             radiance_jacobian_row(p, c, dxy, dz, u[s, 2], out[s, c])
 

@@ -251,8 +251,7 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
                     ata[j, i] = 0.0
                     gram[j, i] = 0.0
             for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-                dz = float(u[s, 2]) * v[s, 2]
+                dxy, dz = lf.direction_terms(u, v, s)
                 r0, r1, r2 = float(r[s, 0]), float(r[s, 1]), float(r[s, 2])  # no float32 squares
                 for j in range(m):
                     for c in range(3):
@@ -310,8 +309,7 @@ def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat,
             k = cluster[li]
             m = nbasis[k]
             for s in range(offsets[lum], offsets[lum + 1]):
-                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]
-                dz = float(u[s, 2]) * v[s, 2]
+                dxy, dz = lf.direction_terms(u, v, s)
                 for j in range(m):
                     for c in range(3):
                         vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
@@ -389,8 +387,7 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
             for s in range(offsets[lum], offsets[lum + 1]):
                 if ft._censored(r, s):  # the RMS figures are over uncensored samples
                     continue
-                dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]
-                dz = float(u[s, 2]) * v[s, 2]
+                dxy, dz = lf.direction_terms(u, v, s)
                 for c in range(3):
                     own = lf.brdf_value(basis[k, 0], c, dxy, dz) * u[s, 2]
                     pred = weights[li, 0] * own

@@ -72,8 +72,7 @@ def _render(params, offsets, u, v, out):
     for lum in prange(offsets.shape[0] - 1):
         p = params[lum]
         for s in range(offsets[lum], offsets[lum + 1]):
-            dxy = float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1]  # float64 even for float32 data
-            dz = float(u[s, 2]) * v[s, 2]
+            dxy, dz = lf.direction_terms(u, v, s)
             for c in range(3):
                 out[s, c] = lf.brdf_value(p, c, dxy, dz) * u[s, 2]
 

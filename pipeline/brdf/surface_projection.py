@@ -436,13 +436,13 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         if len(sample_shot) != offsets[-1] or folds < 2:
             raise ValueError(f"validation needs one shot per sample ({len(sample_shot)} for {offsets[-1]}) "
                              f"and at least 2 folds (got {folds})")
-        score, coverage = _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds,
+        score = _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds,
                                    intensity_weight, ata, atb, group_l, n_groups, candidates, pyramid, weights_for,
                                    cluster_prior)
         informative = score.max(axis=1) > score.min(axis=1)
         pick[informative] = np.argmin(score[informative], axis=1)
         if informative.any():  # else every sample sat in one fold: nothing was predicted
-            heldout_sse = float(score[np.arange(n_groups), pick].sum()) * coverage
+            heldout_sse = float(score[np.arange(n_groups), pick].sum())
     chosen = candidates[pick]
     weights = np.zeros(atb.shape)
     pooled = pyramid.pool(pj.stack_normal_equations(ata, atb))
@@ -497,12 +497,12 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
 
     Returns
     -------
-    score : (G, n_candidates) float64; coverage : float, held-out (uncensored) samples over
-        those scored (1 when every lumitexel is scored).
+    (G, n_candidates) float64, each group's scored SSE scaled by its held-out (uncensored)
+    samples over those scored: an estimate of the SSE over all its lumitexels.
     """
     score = np.zeros((n_groups, len(candidates)))
     rows = validation_rows(group_l, n_groups)
-    held_total, held_scored = 0, 0
+    held_total, held_scored = np.zeros(n_groups), np.zeros(n_groups)
     for fold in range(folds):
         held = (sample_shot % folds) == fold
         if not held.any() or held.all():
@@ -515,11 +515,12 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
         np.subtract(atb, atb_t, out=atb_t)
         pooled_t = pyramid.pool(pj.stack_normal_equations(ata_t, atb_t))
         scored = _gather_samples(held_offsets, held_u, held_v, held_r, rows)
-        held_total += ft.uncensored_count(held_offsets, held_r)
-        held_scored += ft.uncensored_count(scored[0], scored[3])
+        for g in range(n_groups):  # a handful of groups
+            held_total[g] += ft.uncensored_count(held_offsets, held_r, np.flatnonzero(group_l == g))
+            held_scored[g] += ft.uncensored_count(held_offsets, held_r, rows[group_l[rows] == g])
         ata_rows, atb_rows = ata_t[rows], atb_t[rows]
         for j, value in enumerate(candidates):
             weights = weights_for(pooled_t, ata_rows, atb_rows, value, rows)
             sse = pj.lumitexel_sse(basis, nbasis, cluster[rows], *scored, weights)[:, 0]
             score[:, j] += np.bincount(group_l[rows], weights=sse, minlength=n_groups)
-    return score, held_total / max(held_scored, 1)
+    return score * (held_total / np.maximum(held_scored, 1))[:, None]

@@ -10,9 +10,15 @@ took 18 s to compile (issue 19). Heavy loop bodies live in serial ``@njit`` help
 """
 from __future__ import annotations
 
+from numba.core.cpu import ParallelOptions
 
-def prange_only() -> dict:
-    """numba's ``parallel=`` dict that parallelises ``prange`` loops and nothing else. A fresh
-    dict per call: numba consumes (pops) the one it is given."""
-    return dict(prange=True, comprehension=False, reduction=False, inplace_binop=False,
-                setitem=False, numpy=False, stencil=False, fusion=False)
+
+def prange_only() -> ParallelOptions:
+    """numba's ``parallel=`` option that parallelises ``prange`` loops and nothing else.
+
+    An options object, not the dict numba also takes: numba pops the keys of a dict as it
+    reads them, so the dispatcher's copy was left empty after its first compilation, and
+    ``{}`` means "everything on" (every later specialisation compiled as with
+    ``parallel=True``, and the kernel no longer looked parallel to its options)."""
+    return ParallelOptions(dict(prange=True, comprehension=False, reduction=False, inplace_binop=False,
+                                setitem=False, numpy=False, stencil=False, fusion=False))

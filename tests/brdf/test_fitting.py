@@ -201,3 +201,15 @@ def test_free_diffuse_errors_match_a_dense_grid_of_diffuse_factors():
         expected = (best + fixed) / np.maximum(counts, 1)
         # atol: the reference's float32 radiance, not the kernel (float64 sums), sets the floor
         assert np.allclose(fast[:, k], expected, rtol=1e-4, atol=1e-8), k
+
+
+def test_kernels_keep_prange_only_after_compiling():
+    """numba pops the keys of a ``parallel=`` dict as it reads them: a dict left the dispatcher
+    with ``{}`` ("everything parallel") for its next specialisation. pipeline.jit passes an
+    options object instead; it must still read prange-only after a compilation."""
+    from pipeline.brdf import synthetic as sy
+
+    data = sy.make_lumitexels(1, width=4, height=4, samples=3, seed=0)
+    ft.combo_objective(sy.default_materials(1), np.ones((16, 1)), data.offsets, data.u, data.v, data.r)
+    options = ft._combo_kernel.targetoptions["parallel"]
+    assert options.prange and not (options.numpy or options.reduction or options.setitem or options.fusion)

@@ -53,8 +53,8 @@ BRIGHTNESS_BOUND = 1.5
 
 
 def test_gourd_twins_keep_their_materials(gourd_run):
-    """Measured at this density: enamel 0.968, matte 0.810, silver 0.998, satin 0.994 (0.000 for
-    the matte before the coherent labels). The matte's bound is under the issue's 0.95: about a
+    """Measured at this density (2026-12-21): enamel 0.968, matte 0.811, silver 0.998, satin 0.994
+    (0.000 for the matte before the coherent labels). The matte's bound is under the issue's 0.95: about a
     fifth of it still lands in the enamel's label (README, "Accuracy across captures")."""
     _, purity = gourd_run
     for material, bound in {"red enamel": 0.95, "red matte": 0.75, "silver": 0.95, "teal satin": 0.95}.items():
@@ -68,15 +68,17 @@ def test_gourd_shows_no_light_its_photographs_do_not(gourd_run):
 
 
 def test_merl_gourd_keeps_every_measured_material(merl_gourd_run):
-    _, purity = merl_gourd_run  # measured: 7 clusters, 0.971 0.973 0.986 0.990
+    _, purity = merl_gourd_run  # measured: 8 clusters, 0.973 0.976 0.985 0.983 (phenolic 0.003 before the
+    # clustering could keep the state its held-out shots chose: docs/stages.md, "Automatic |M|")
     for material in ("brass", "specular-red-phenolic", "red-fabric2", "white-marble"):
         assert purity[material] >= 0.90, (material, purity)
 
 
 def test_merl_gourd_shows_no_light_its_photographs_do_not(merl_gourd_run):
-    """Measured at this density: max x1.09, p99.9 x1.06 (x1.80 / x7.95 with one lobe: the brass
-    and marble fitted as diffuse plus a lobe at N ~ 10 000; the default second lobe carries
-    their broad shoulder)."""
+    """Measured at this density: max x1.44, p99.9 x1.31 (x1.58 / x1.74 with every cluster's
+    texture projection kept: docs/stages.md, "Texture projection judged by held-out shots";
+    x1.80 / x7.95 with one lobe: the brass and marble fitted as diffuse plus a lobe at
+    N ~ 10 000)."""
     result, _ = merl_gourd_run
     assert result["worst_brightness_ratio_max"] <= BRIGHTNESS_BOUND
     assert result["worst_brightness_ratio_p999"] <= BRIGHTNESS_BOUND

@@ -963,6 +963,37 @@ def add_lobe(params, n_factor: float = 0.2, height: float = 0.25) -> np.ndarray:
     return make_feasible(np.concatenate([p, lobe], axis=1))
 
 
+def strongest_lobe(params) -> np.ndarray:
+    """``params`` (3, P) with only its lobe of the most energy (summed over channels): (3, 4)."""
+    p = np.asarray(params, dtype=np.float64)
+    lobe = int(np.argmax(lf.lobe_energy(p).sum(axis=0)))
+    return np.concatenate([p[:, :1], p[:, 1 + 3 * lobe:4 + 3 * lobe]], axis=1)
+
+
+#: Two lobes count as two only when their exponents differ by at least this factor (in the
+#: channel where they carry the most energy): the labels' lobe widths span 2^-1/2 to 2^1/2
+#: around one lobe, the roughness variation inside one material.
+DISTINCT_LOBE_RATIO = 2.0
+
+
+def distinct_lobes(params) -> bool:
+    """Whether the lobes of ``params`` (3, P) are a sharp and a broad one, not one lobe split in two.
+
+    A second lobe of nearly the same exponent lowers the training error of a cluster whose
+    roughness varies (a blend of exponents) without being a second scale of reflection; with it
+    the automatic projection becomes the texture one, which cannot pool a sparse material's
+    highlights (measured on the blob: a gold cluster fitted N 71 + 90 relit at 0.144 against
+    0.078 with one lobe). The exponents are compared in the channel with the most lobe energy.
+    """
+    p = np.asarray(params, dtype=np.float64)
+    if lf.lobe_count(p) < 2:
+        return True
+    energy = lf.lobe_energy(p)  # (3, K)
+    channel = int(np.argmax(energy.sum(axis=1)))
+    exponents = p[channel, 3::3][energy[channel] > 0]
+    return len(exponents) < 2 or float(exponents.max() / exponents.min()) >= DISTINCT_LOBE_RATIO
+
+
 # --------------------------------------------------------------------------- selection (6.1)
 @njit(parallel=prange_only(), cache=True, fastmath=False)
 def _highlight_score(sel, offsets, u, v, exponent, out):

@@ -11,7 +11,8 @@ Steps (``MaterialFit.timings`` keys)
     labels   coherent labels over the surface (:mod:`labels`, ``coherent_labels``): graph cuts
              alternated with refits, the clusters' lobe-free twins among the candidates; kept
              only where they predict held-out shots better than the clusters
-    project  seed 7: per-cluster bases, NNLS weights for every lumitexel
+    project  seed 7: per-cluster bases, NNLS weights for every lumitexel; with shots known, a
+             cluster keeps them only where they predict held-out shots better than its BRDF
     pfa      seed 7.1: bases refined on up to ``pfa_subset`` lumitexels per cluster, everything
              re-projected; a cluster keeps its refined basis only if the error over all of its
              lumitexels went down (so F-RMS <= P-RMS by construction)
@@ -34,7 +35,7 @@ the RMS figures, which are over the uncensored samples.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Annotated, Literal
 
 import numpy as np
@@ -69,7 +70,8 @@ class MaterialFitConfig:
     lobes: PositiveInt | Literal["auto"] = "auto"
     """Lafortune lobes per BRDF, or "auto": a cluster gets a second lobe (a sharp and a broad
     one, as measured metals and paints need) when that lowers its error by more than
-    ``lobe_margin`` (relative). docs/stages.md has the measurements."""
+    ``lobe_margin`` (relative) and the two exponents differ by at least
+    :data:`fitting.DISTINCT_LOBE_RATIO`. docs/stages.md has the measurements."""
     tau: PositiveFloat = 0.5
     """Eq. 4 split scale, in units of the per-lumitexel parameter spread."""
     epsilon: Fraction = 0.01
@@ -158,6 +160,12 @@ class MaterialFitConfig:
     window carries their lobe weights to the texels around. 0 = single scale."""
     projection_coarse_ridge: NonNegativeFloat = 0.3
     """Ridge of the fine step towards the coarse weights (relative, as ``projection_ridge``)."""
+    validate_projection: bool = True
+    """Texture projection with the samples' shots known (``cluster_folds`` > 1): a cluster keeps
+    its blend of bases only where that predicts held-out shots better than its own BRDF by
+    ``validation_margin``; elsewhere its lumitexels take the cluster BRDF. Where the model
+    cannot follow the material (measured BRDFs), a per-texel blend fits the sampled directions
+    and not the others."""
     refit_evals: NonNegativeInt = 40
     """Objective evaluations of warm-started refits during clustering."""
     final_evals: NonNegativeInt = 150
@@ -227,7 +235,10 @@ class MaterialFit:
     material_group: list = field(default_factory=list)
     """Surface projection: the material group of each cluster (clusters of one material)."""
     held_out_clusters: int | None = None
-    """Automatic |M|: the most clusters that predicted the held-out shots (the cap), or None."""
+    """Automatic |M|: the clusters the held-out shots chose (before the labels), or None."""
+    clusters_from_kept_shots: bool | None = None
+    """Automatic |M|: whether the clusters are the held-out choice's own state (True) or the
+    clustering of all shots stopped at its size (False); None without the shots."""
     energy_scaled_texels: float = 0.0
     """Fraction of lumitexels whose weights :func:`plausibility.conserve_energy` scaled down."""
     labels_kept: bool | None = None
@@ -236,6 +247,9 @@ class MaterialFit:
     """Coherent labels: relative decrease of the held-out shots' error against the clusters."""
     peak_capped_texels: float = 0.0
     """Fraction of lumitexels whose lobes :func:`plausibility.cap_peaks` scaled down."""
+    projected: list = field(default_factory=list)
+    """Texture projection: per cluster, whether it kept its blend of bases (False: the held-out
+    shots preferred the cluster BRDF, ``validate_projection``); empty for the surface projection."""
     pooling_ridge: list = field(default_factory=list)
     """Surface projection: the pooling ridge each cluster's group took (leave-shots-out choice
     among ``MaterialFitConfig.surface_coarse_ridge``)."""
@@ -365,8 +379,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     n_samples = ft.uncensored_count(offsets, r)  # the RMS figures are over uncensored samples
     fill = nearest_measured(position, counts) if position is not None else None
     timings = {}
-    auto_lobes = cfg.lobes == "auto"
-    k_cluster = 1 if auto_lobes else int(cfg.lobes)
+    k_cluster = 1 if cfg.lobes == "auto" else int(cfg.lobes)  # lobes of the clustering
     split_memo = []
 
     def shot_split():
@@ -388,43 +401,27 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         single = ft.initial_guesses(offsets, u, v, r, sel, k_cluster)[0]
         clus = cl.Clustering(params=single[None], assign=np.zeros(0, np.int32), sel=sel,
                              single=single, history=[])
-        held_out_clusters = None
+        held_out_clusters = alternative = None
     else:
-        clus, held_out_clusters = _cluster(offsets, u, v, r, sel, k_cluster, cfg, report,
-                                           shot_split() if cfg.materials is None else None)
+        clus, held_out_clusters, alternative = _cluster(offsets, u, v, r, sel, k_cluster, cfg, report,
+                                                        shot_split() if cfg.materials is None else None)
+    from_kept_shots = None if held_out_clusters is None else False
     timings["cluster"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    report("assign", 0.0)
-    params = clus.params.copy()
-    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
-    timings["assign"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    refined = []
-    for k in range(params.shape[0]):  # per cluster (a handful): refit on more lumitexels
-        report("refit", k / params.shape[0])
-        members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 1 + k,
-                                       candidates=np.flatnonzero(cluster == k))
-        if len(members) == 0:
-            refined.append(params[k])
-            continue
-        fit1 = ft.fit_brdf(offsets, u, v, r, members, k_cluster, init=params[k],
-                           intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals,
-                           revive_dead_lobes=cfg.revive_dead_lobes)
-        best = fit1.params
-        if auto_lobes:
-            starts = [ft.add_lobe(fit1.params, nf) for nf in (0.2, 5.0)]
-            fit2 = ft.fit_brdf(offsets, u, v, r, members, 2, init=starts,
-                               intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals,
-                               revive_dead_lobes=cfg.revive_dead_lobes)
-            if fit2.error < (1.0 - cfg.lobe_margin) * fit1.error:
-                best = fit2.params
-        refined.append(best)
-    lobes = max(lf.lobe_count(p) for p in refined)
-    params = np.stack([_pad_lobes(p, lobes) for p in refined])
-    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
-    timings["refit"] = time.perf_counter() - t
+    if alternative is not None:
+        # automatic |M|: the clustering of all shots and the held-out choice's own state, both
+        # refitted on a subset of fixed size (``refit_size / 4`` lumitexels per cluster,
+        # ``refit_evals``: a tenth of the full refit's work); the second is taken when it then
+        # fits every sample better (_cluster)
+        screen = replace(cfg, refit_size=max(cfg.refit_size // 4, 1), final_evals=cfg.refit_evals)
+        sse = [_assigned_sse_total(_refit_clusters(c.params, offsets, u, v, r, counts, texel, screen, fill, report,
+                                                   timings)[0], offsets, u, v, r, cfg.intensity_weight)
+               for c in (clus, alternative)]
+        from_kept_shots = bool(sse[1] < (1.0 - cfg.validation_margin) * sse[0])
+        if from_kept_shots:
+            clus = alternative
+    params, cluster = _refit_clusters(clus.params, offsets, u, v, r, counts, texel, cfg, fill, report, timings)
+    lobes = lf.lobe_count(params)
 
     if cfg.coherent_labels and position is not None and params.shape[0] > 0 and lobes:
         t = time.perf_counter()
@@ -445,6 +442,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         raise ValueError(f'projection must be "auto", "surface" or "texture", got {cfg.projection!r}')
     surface = mode == "surface" and position is not None
     pooling = {}
+    projected = np.zeros(0, bool)
     if surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_on_surface(
             params, cluster, offsets, u, v, r, position, sample_shot, n_samples, cfg, report, timings, pooling)
@@ -459,8 +457,9 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         if not surface:
             timings["project_rejected"] = timings.pop("project")
     if not surface:
-        basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_in_texture(
-            params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings)
+        basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa, projected = _project_in_texture(
+            params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings,
+            shot_split() if cfg.validate_projection else None)
 
     t = time.perf_counter()
     single = _pad_lobes(clus.single, lobes)
@@ -496,8 +495,69 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         projection="surface" if surface else "texture",
         material_group=pooling.get("group", []) if surface else [],
         pooling_ridge=pooling.get("ridge", []) if surface else [], held_out_clusters=held_out_clusters,
+        clusters_from_kept_shots=from_kept_shots,
         energy_scaled_texels=float(energy.get("scaled_texels", 0.0)), peak_capped_texels=float(peak_capped),
-        labels_kept=label_figures.get("labels_kept"), labels_heldout_gain=label_figures.get("labels_heldout_gain"))
+        labels_kept=label_figures.get("labels_kept"), labels_heldout_gain=label_figures.get("labels_heldout_gain"),
+        projected=[bool(x) for x in projected])
+
+
+def _refit_clusters(params, offsets, u, v, r, counts, texel, cfg: MaterialFitConfig, fill, report, timings):
+    """Seed 6.1's "refit on more": every lumitexel assigned (eq. 5), every cluster refitted on up
+    to ``refit_size`` of its lumitexels, the second lobe tried with ``lobes="auto"``, then every
+    lumitexel assigned again. Adds to ``timings["assign"]`` and ``timings["refit"]``.
+
+    Returns
+    -------
+    params : (C, 3, P) float64 with the lobes of the BRDF that has most (zero lobes padded);
+    cluster : (L,) int32.
+    """
+    t = time.perf_counter()
+    report("assign", 0.0)
+    params = np.array(params, dtype=np.float64)
+    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
+    timings["assign"] = timings.get("assign", 0.0) + time.perf_counter() - t
+    t = time.perf_counter()
+    auto_lobes = cfg.lobes == "auto"
+    k_cluster = 1 if auto_lobes else int(cfg.lobes)
+    refined = []
+    for k in range(params.shape[0]):  # per cluster (a handful): refit on more lumitexels
+        report("refit", k / params.shape[0])
+        members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 1 + k,
+                                       candidates=np.flatnonzero(cluster == k))
+        if len(members) == 0:
+            refined.append(params[k])
+            continue
+        fit1 = ft.fit_brdf(offsets, u, v, r, members, k_cluster, init=params[k],
+                           intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals,
+                           revive_dead_lobes=cfg.revive_dead_lobes)
+        best = fit1.params
+        if auto_lobes:
+            starts = [ft.add_lobe(fit1.params, nf) for nf in (0.2, 5.0)]
+            fit2 = ft.fit_brdf(offsets, u, v, r, members, 2, init=starts,
+                               intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals,
+                               revive_dead_lobes=cfg.revive_dead_lobes)
+            # the one-lobe rival also starts from the two-lobe fit's stronger lobe: the two-lobe
+            # fit starts from more points, and a gain that one lobe alone keeps is no second lobe
+            # (measured on the gourd: a "second" lobe of peak < 0.005 won by a better first lobe)
+            one = ft.fit_brdf(offsets, u, v, r, members, 1, init=[fit1.params, ft.strongest_lobe(fit2.params)],
+                              intensity_weight=cfg.intensity_weight, maxeval=cfg.refit_evals,
+                              revive_dead_lobes=cfg.revive_dead_lobes)
+            if one.error < fit1.error:
+                fit1, best = one, one.params
+            if fit2.error < (1.0 - cfg.lobe_margin) * fit1.error and ft.distinct_lobes(fit2.params):
+                best = fit2.params
+        refined.append(best)
+    lobes = max(lf.lobe_count(p) for p in refined)
+    params = np.stack([_pad_lobes(p, lobes) for p in refined])
+    cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
+    timings["refit"] = timings.get("refit", 0.0) + time.perf_counter() - t
+    return params, cluster
+
+
+def _assigned_sse_total(params, offsets, u, v, r, intensity_weight) -> float:
+    """Summed seed eq. 1 error of every lumitexel's samples under the BRDF that fits them best."""
+    counts = np.diff(offsets).astype(np.float64)
+    return float((ft.lumitexel_errors(params, offsets, u, v, r, None, intensity_weight).min(axis=1) * counts).sum())
 
 
 def _coherent(params, cluster, offsets, u, v, r, position, split, lobes, cfg: MaterialFitConfig, progress):
@@ -552,30 +612,42 @@ def _coherent(params, cluster, offsets, u, v, r, position, split, lobes, cfg: Ma
 
 
 def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, split):
-    """Splitting and reclustering; automatic |M| capped by held-out shots when they are known.
+    """Splitting and reclustering; automatic |M| chosen by held-out shots when they are known.
 
     With automatic |M| and the samples' shots, a first clustering on all but every
     ``cluster_folds``-th shot picks how many clusters predict the held-out shots (see
-    :mod:`clustering`); the clustering on all samples then stops there. Measured: the DiLiGenT
-    ball (one material, 80 lights) gets 1 cluster instead of 4 (relighting 0.074 instead of
-    0.186); the blob keeps its materials apart as before (full density: 4 clusters, 0.078).
+    :mod:`clustering`); a clustering of all shots then stops there. Both clusterings of that
+    size go to the refit, and the first one's is kept only where its refitted BRDFs fit all
+    samples better by ``validation_margin`` (equal sizes: a fair comparison on all shots).
+    Measured: the DiLiGenT ball (one material, 80 lights) gets 1 cluster instead of 4
+    (relighting 0.074 instead of 0.186); the blob keeps its materials apart (full density: 4
+    clusters, 0.078).
 
     Returns
     -------
-    Clustering, and the cap the held-out shots set (None without one).
+    Clustering of all shots; the number of clusters the held-out shots chose; the held-out
+    choice's own state, the other candidate of that size (both None without the shots).
     """
-    def run(data, max_clusters, validation=None, weight=1.0):
+    def run(data, max_clusters, validation=None):
+        weight, offset = (0.5, 0.0) if validation is not None else (0.5, 0.5) if split is not None else (1.0, 0.0)
         return cl.cluster_lumitexels(
             *data, sel, cfg.materials, lobes, cfg.tau, cfg.epsilon, cfg.max_global_iterations,
             split_margin=cfg.split_margin, max_clusters=max_clusters, intensity_weight=cfg.intensity_weight,
-            refit_evals=cfg.refit_evals, progress=lambda f: report("cluster", weight * f),
+            refit_evals=cfg.refit_evals, progress=lambda f: report("cluster", offset + weight * f),
             validation=validation, validation_margin=cfg.validation_margin,
             revive_dead_lobes=cfg.revive_dead_lobes)
 
-    cap = None
     if cfg.materials is None and split is not None:
-        cap = run(split[0], cfg.max_clusters, validation=split[1], weight=0.5).params.shape[0]
-    return run((offsets, u, v, r), cap or cfg.max_clusters), cap
+        validated = run(split[0], cfg.max_clusters, validation=split[1])
+        size = validated.params.shape[0]
+        # The rerun on all shots, stopped at that size, may split other clusters first than the
+        # validated run did (measured on merl_gourd at half density: the validated run split the
+        # red phenolic from the red fabric as its 5th cluster, the rerun split the brass twice
+        # instead and left the phenolic merged, purity 0.003). Both are refitted; the caller
+        # keeps the rerun unless the validated state then fits all samples better. One cluster
+        # has no order of splits: the single BRDF of all shots is the one to keep.
+        return run((offsets, u, v, r), size), size, validated if size > 1 else None
+    return run((offsets, u, v, r), cfg.max_clusters), None, None
 
 
 def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot, n_samples, cfg, report,
@@ -606,26 +678,43 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot
     return basis, nbasis, weights, rms_clusters, rms_proj, rms_proj
 
 
-def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings):
-    """Eq. 7 on per-cluster bases pooled in texture space (:mod:`projection`), then PFA (eq. 8)."""
+def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg, report, timings, split=None):
+    """Eq. 7 on per-cluster bases pooled in texture space (:mod:`projection`), then PFA (eq. 8).
+
+    With ``split`` (kept and held-out shots, :func:`fitting.split_by_shot`), each cluster keeps
+    the projection only where it predicts the held-out shots better than the cluster's own BRDF
+    (:func:`_projection_pays`); elsewhere its lumitexels take the cluster BRDF (weight 1 on slot
+    0) and its basis is not refined.
+
+    Returns
+    -------
+    basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa, projected (C,) bool.
+    """
     t = time.perf_counter()
     report("project", 0.0)
     basis, nbasis = pj.build_bases(params, cluster, texel, cfg.basis_size, cfg.variant_delta)
     pool = pj.texel_neighbours(texel, cfg.projection_radius) if cfg.projection_radius > 0 else None
 
-    def project_all(current_basis):
+    def project_all(current_basis, data=(offsets, u, v, r)):
         if cfg.projection_coarse_radius > 0:
-            return pj.project_multiscale(current_basis, nbasis, cluster, offsets, u, v, r, texel,
+            return pj.project_multiscale(current_basis, nbasis, cluster, *data, texel,
                                          cfg.projection_coarse_radius, cfg.projection_radius,
                                          cfg.intensity_weight, cfg.projection_ridge,
                                          cfg.projection_coarse_ridge)
         if pool is None:
-            return pj.project(current_basis, nbasis, cluster, offsets, u, v, r, None, cfg.intensity_weight,
+            return pj.project(current_basis, nbasis, cluster, *data, None, cfg.intensity_weight,
                               return_sse=True, ridge=cfg.projection_ridge)
-        return pj.project_pooled(current_basis, nbasis, cluster, offsets, u, v, r, pool[0], pool[1],
+        return pj.project_pooled(current_basis, nbasis, cluster, *data, pool[0], pool[1],
                                  cfg.intensity_weight, cfg.projection_ridge)
 
     weights, sse = project_all(basis)
+    projected = np.ones(params.shape[0], bool)
+    if split is not None:
+        projected = _projection_pays(basis, cluster, project_all(basis, split[0])[0], split[1], cfg)
+        own = ~projected[cluster]
+        weights[own] = 0.0
+        weights[own, 0] = 1.0
+        sse[own, 0] = sse[own, 1]
     sse_proj = sse[:, 0]
     rms_proj = ft.rms_of(sse_proj.sum(), n_samples)
     rms_clusters = ft.rms_of(sse[:, 1].sum(), n_samples)  # slot 0 is the cluster BRDF
@@ -633,9 +722,9 @@ def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg
 
     t = time.perf_counter()
     rms_pfa = rms_proj
-    if cfg.pfa_iterations > 0:
+    if cfg.pfa_iterations > 0 and projected.any():
         new_basis = basis.copy()
-        for k in range(params.shape[0]):
+        for k in np.flatnonzero(projected):
             report("pfa", k / params.shape[0])
             members = ft.select_lumitexels(offsets, u, v, cfg.pfa_subset, seed=cfg.seed + 101 + k,
                                            candidates=np.flatnonzero(cluster == k))
@@ -647,11 +736,31 @@ def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg
         new_weights, sse = project_all(new_basis)
         sse_new = sse[:, 0]
         n_c = params.shape[0]
-        better = (np.bincount(cluster, sse_new, minlength=n_c)
-                  < np.bincount(cluster, sse_proj, minlength=n_c))
+        better = projected & (np.bincount(cluster, sse_new, minlength=n_c)
+                              < np.bincount(cluster, sse_proj, minlength=n_c))
         take = better[cluster]
         basis[better] = new_basis[better]
         weights[take] = new_weights[take]
         rms_pfa = ft.rms_of(np.where(take, sse_new, sse_proj).sum(), n_samples)
     timings["pfa"] = time.perf_counter() - t
-    return basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa
+    return basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa, projected
+
+
+def _projection_pays(basis, cluster, kept_weights, held, cfg: MaterialFitConfig) -> np.ndarray:
+    """(C,) bool: clusters whose projection predicts held-out shots better than their own BRDF.
+
+    The weights are projected from the kept shots only and judged on the held-out ones (seed
+    eq. 1 error), against weight 1 on the cluster's BRDF (basis slot 0), which was fitted to
+    every shot (a few parameters over a cluster's many samples: no advantage worth the name).
+    The projection must win by ``validation_margin`` (relative), the rule of automatic |M|: a
+    blend of bases is the more complex model. Measured on merl_gourd at half density (measured
+    BRDFs no Lafortune blend fits away from its samples): relighting 0.98 with every cluster
+    projected against 0.68 with the cluster BRDFs alone, p99.9 brightness 1.74x the
+    photograph's against 1.53x.
+    """
+    own = np.zeros_like(kept_weights)
+    own[:, 0] = 1.0
+    n_c = basis.shape[0]
+    errors = [np.bincount(cluster, ft.assigned_sse(basis, w, cluster, *held, None, cfg.intensity_weight), minlength=n_c)
+              for w in (kept_weights, own)]
+    return errors[0] < (1.0 - cfg.validation_margin) * errors[1]

@@ -105,7 +105,10 @@ def run(ctx, config: MaterialFitConfig) -> dict:
     log.info("fit: %d clusters, 1-RMS %.4g  C-RMS %.4g  P-RMS %.4g  F-RMS %.4g", figures["clusters"],
              fit.rms_single, fit.rms_clusters, fit.rms_projected, fit.rms_pfa)
     if fit.held_out_clusters is not None:
-        log.info("fit: automatic |M|: held-out shots cap the clusters at %d", fit.held_out_clusters)
+        log.info("fit: automatic |M|: the held-out shots chose %d clusters", fit.held_out_clusters)
+    if fit.projected and not all(fit.projected):
+        log.info("fit: texture projection kept by the held-out shots in %d of %d clusters (the rest: their "
+                 "cluster BRDF)", sum(fit.projected), len(fit.projected))
     if fit.pooling_ridge:
         log.info("fit: surface projection, material group / pooling ridge per cluster: %s",
                  ", ".join(f"{g}/{r:g}" for g, r in zip(fit.material_group, fit.pooling_ridge)))

@@ -213,3 +213,17 @@ def test_kernels_keep_prange_only_after_compiling():
     ft.combo_objective(sy.default_materials(1), np.ones((16, 1)), data.offsets, data.u, data.v, data.r)
     options = ft._combo_kernel.targetoptions["parallel"]
     assert options.prange and not (options.numpy or options.reduction or options.setitem or options.fusion)
+
+
+def test_distinct_lobes_tells_a_sharp_and_a_broad_lobe_from_one_lobe_split_in_two():
+    def two(n1, n2, weak=1.0):
+        lobe = lambda n, c: [-c, c, n]
+        return np.array([[0.1, *lobe(n1, 1.0), *lobe(n2, weak)]] * 3)
+
+    assert ft.distinct_lobes(two(1000.0, 20.0))
+    assert not ft.distinct_lobes(two(90.0, 70.0))
+    assert ft.distinct_lobes(two(90.0, 70.0)[:, :4])  # one lobe: nothing to tell apart
+    # the exponents are read where the lobes carry their energy: a dead lobe does not count
+    assert ft.distinct_lobes(two(90.0, 20.0, weak=0.0))
+    strongest = ft.strongest_lobe(two(90.0, 20.0, weak=0.5))
+    assert strongest.shape == (3, 4) and np.all(strongest[:, 3] == 90.0)

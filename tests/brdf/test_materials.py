@@ -174,3 +174,61 @@ def test_coherent_labels_add_no_twin_to_a_single_material():
 
     _, peak = pl.lobe_peaks(res.cluster_params)
     assert np.all(peak[np.unique(res.cluster)] > 1.0)
+
+
+def _one_material_with_shots(variation, seed):
+    from test_labels import ENAMEL
+
+    d = sy.make_lumitexels(ENAMEL[None], width=50, height=50, samples=8, noise=0.03, variation=variation,
+                           patches_per_material=1, highlight_fraction=0.2, seed=seed)
+    shot = np.random.default_rng(seed).integers(0, 8, size=len(d.u))
+    return d, shot
+
+
+@pytest.mark.parametrize("variation, kept", [(0.4, True), (0.0, False)])
+def test_texture_projection_is_kept_only_where_it_predicts_held_out_shots(variation, kept):
+    """Albedo and exponent that vary over the surface: the blend of bases predicts held-out
+    shots better than the cluster BRDF, so it stays. One uniform material: a per-texel blend
+    can only fit the noise of the kept shots, so every texel takes the cluster BRDF."""
+    d, shot = _one_material_with_shots(variation, seed=11)
+    cfg = mt.MaterialFitConfig(materials=1, lobes=1, projection="texture", subset_size=1500, refit_size=2500,
+                               pfa_iterations=5, pfa_subset=300, coherent_labels=False)
+    res = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, cfg, sample_shot=shot)
+    assert res.projected == [kept]
+    one_hot = np.zeros(res.weights.shape[1], np.float32)
+    one_hot[0] = 1.0
+    assert bool(np.all(res.weights == one_hot)) == (not kept)
+    unchecked = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, mt.MaterialFitConfig(
+        **{**cfg.__dict__, "validate_projection": False}), sample_shot=shot)
+    assert unchecked.projected == [True]
+
+
+@pytest.mark.parametrize("rerun_kind, kept_state", [("merged", True), ("same", False)])
+def test_automatic_material_count_keeps_the_rerun_unless_the_held_out_state_fits_better(
+        monkeypatch, rerun_kind, kept_state):
+    """The clustering of all shots, stopped at the size the held-out shots chose, is the result
+    unless the held-out choice's own state, refitted like it, fits all samples better: a rerun
+    that merged the twins into one BRDF loses to it; one as good (the same clusters) stays."""
+    from pipeline.brdf import clustering as cl
+
+    d, position, shot = _twins_with_shots(seed=7)
+    runs = []
+    original = cl.cluster_lumitexels
+
+    def counted(*args, **kwargs):
+        result = original(*args, **kwargs)
+        if runs:  # the rerun on all shots
+            params = runs[0].params.copy()
+            if rerun_kind == "merged":
+                params[:] = result.single
+            result = cl.Clustering(params=params, assign=runs[0].assign, sel=result.sel, single=result.single,
+                                   history=result.history)
+        runs.append(result)
+        return result
+
+    monkeypatch.setattr(cl, "cluster_lumitexels", counted)
+    cfg = mt.MaterialFitConfig(materials=None, subset_size=1500, refit_size=2500, projection="texture",
+                               pfa_iterations=0, coherent_labels=False)
+    res = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, cfg, position=position, sample_shot=shot)
+    assert len(runs) == 2 and res.held_out_clusters == len(runs[0].params) >= 2
+    assert res.clusters_from_kept_shots is kept_state

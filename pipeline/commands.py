@@ -143,6 +143,54 @@ def _synth(args) -> int:
     return 0
 
 
+def _import_colmap(args) -> int:
+    from .acquisition.colmap_io import read_colmap
+
+    return _write_import(args, lambda lights, transform: read_colmap(
+        args.source, args.images, args.mesh, lights, args.output, name=args.name, mesh_from_model=transform,
+        light_intensity=args.light_intensity, color_space=args.color_space))
+
+
+def _import_metashape(args) -> int:
+    from .acquisition.metashape_io import read_metashape
+
+    return _write_import(args, lambda lights, transform: read_metashape(
+        args.source, args.images, args.mesh, lights, args.output, name=args.name, mesh_from_world=transform,
+        light_intensity=args.light_intensity, color_space=args.color_space, chunk_label=args.chunk))
+
+
+def _write_import(args, read) -> int:
+    """Lights and transform from the options, ``read(lights, transform) -> ImportedCapture``,
+    then the manifest written only once it passes ingest's checks (nothing half-written)."""
+    import json
+    import os
+
+    from .acquisition.colmap_io import CaptureImportError, load_lights
+    from .manifest import load_manifest
+
+    lights = load_lights(args.lights) if args.lights else {"*": {"position": list(args.light_position)}}
+    transform = None
+    if args.transform:
+        try:
+            transform = json.loads(args.transform.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise CaptureImportError(f"{args.transform}: cannot read the transform ({error})") from error
+    imported = read(lights, transform)
+    for name, reason in imported.skipped:
+        log.warning("import: skipped %s: %s", name, reason)
+    temporary = args.output.with_name(f".{args.output.name}.{os.getpid()}")
+    temporary.parent.mkdir(parents=True, exist_ok=True)
+    temporary.write_text(json.dumps(imported.manifest, indent=1))
+    try:
+        load_manifest(temporary, allow_outside_paths=args.allow_outside_paths)
+    except BaseException:
+        temporary.unlink()
+        raise
+    os.replace(temporary, args.output)
+    print(f"wrote {args.output}: {len(imported.manifest['shots'])} shots, {len(imported.skipped)} skipped")
+    return 0
+
+
 def _precompile(args) -> int:
     from .precompile import precompile
 
@@ -269,6 +317,43 @@ def add_commands(commands, common) -> None:
     common(sub)
     add_config_options(sub, SynthConfig)
     sub.set_defaults(handler=_synth)
+
+    sub = commands.add_parser("import", help="write a capture manifest from another tool's cameras (COLMAP, Metashape)")
+    tools = sub.add_subparsers(dest="tool", required=True, metavar="TOOL")
+    colmap = tools.add_parser("colmap", help="a COLMAP sparse model (cameras/images .bin or .txt)",
+                              description="Cameras of a COLMAP sparse model as a capture manifest v1 "
+                                          "(pipeline/acquisition/colmap_io.py). Images without a pose, a file "
+                                          "or a light are listed and skipped.")
+    colmap.add_argument("source", type=Path, help="the sparse model folder (e.g. sparse/0)")
+    colmap.add_argument("--transform", type=Path,
+                        help="JSON mesh_from_model similarity: a 4x4 matrix or {scale, rotation, translation}")
+    metashape = tools.add_parser("metashape", help="an Agisoft Metashape camera XML export",
+                                 description="Cameras of a Metashape camera XML (File > Export Cameras) as a "
+                                             "capture manifest v1 (pipeline/acquisition/metashape_io.py). The "
+                                             "chunk transform is applied: the mesh is in Metashape's world frame "
+                                             "unless --transform says otherwise. Disabled and unaligned cameras "
+                                             "are listed and skipped.")
+    metashape.add_argument("source", type=Path, help="the cameras XML")
+    metashape.add_argument("--transform", type=Path,
+                           help="JSON mesh_from_world similarity: a 4x4 matrix or {scale, rotation, translation}")
+    metashape.add_argument("--chunk", help="the chunk's label when the file holds several (default: the first)")
+    for tool, handler in ((colmap, _import_colmap), (metashape, _import_metashape)):
+        tool.add_argument("--images", type=Path, required=True, help="folder of the photographs")
+        tool.add_argument("--mesh", type=Path, required=True, help="the object's mesh (PLY or OBJ)")
+        light = tool.add_mutually_exclusive_group(required=True)
+        light.add_argument("--lights", type=Path,
+                           help="JSON {image name: light object} or a manifest v1 whose shots give them, by image file name")
+        light.add_argument("--light-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                           help="one point light for every shot, in the mesh's frame")
+        tool.add_argument("--light-intensity", type=float, nargs=3, default=(1.0, 1.0, 1.0), metavar=("R", "G", "B"),
+                          help="the manifest's light_intensity (default 1 1 1)")
+        tool.add_argument("--name", help="object name (default: the mesh file's stem)")
+        tool.add_argument("--color-space", default="lin_rec709", help="OCIO colour space of the images (default lin_rec709)")
+        tool.add_argument("-o", "--output", type=Path, required=True, help="the manifest to write (capture.json)")
+        tool.add_argument("--allow-outside-paths", action="store_true",
+                          help="accept images and a mesh outside the manifest's folder (ingest then needs it too)")
+        common(tool)
+        tool.set_defaults(handler=handler)
 
     sub = commands.add_parser("precompile", help="compile the fit's numba kernels into the user cache "
                                                   "(make venv runs it; pipeline/precompile.py)")

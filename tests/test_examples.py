@@ -59,3 +59,18 @@ def test_read_brdf_prints_the_surface_point(reconstructed):
     assert np.linalg.norm(result["position"]) == pytest.approx(0.1, rel=0.05)  # the synthetic sphere's radius
     value = result["evaluate"](np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 1.0]]))
     assert value.shape == (1, 3) and np.all(value > 0)
+
+
+def test_from_colmap_walkthrough_imports_and_ingests(tmp_path):
+    """The README's "From COLMAP" commands on the example's object."""
+    from pipeline.cli import main
+    from pipeline.manifest import load_manifest
+
+    folder = tmp_path / "colmap_object"
+    _run(EXAMPLES / "from_colmap.py", folder, cwd=tmp_path)
+    assert main(["import", "colmap", str(folder / "sparse"), "--images", str(folder / "images"), "--mesh",
+                 str(folder / "mesh.ply"), "--lights", str(folder / "lights.json"), "--transform",
+                 str(folder / "transform.json"), "-o", str(folder / "capture.json")]) == 0
+    capture = load_manifest(folder / "capture.json")
+    assert len(capture.shots) == 12 and capture.shots[0].light.kind == "point"
+    assert main(["-q", "ingest", str(folder / "capture.json"), "-o", str(tmp_path / "out")]) == 0

@@ -168,7 +168,8 @@ def _write_import(args, read) -> int:
     from .acquisition.colmap_io import CaptureImportError, load_lights
     from .manifest import load_manifest
 
-    lights = load_lights(args.lights) if args.lights else {"*": {"position": list(args.light_position)}}
+    lights = (load_lights(args.lights) if args.lights else {"*": {"flash": list(args.flash)}} if args.flash
+              else {"*": {"position": list(args.light_position)}})
     transform = None
     if args.transform:
         try:
@@ -345,6 +346,9 @@ def add_commands(commands, common) -> None:
                            help="JSON {image name: light object} or a manifest v1 whose shots give them, by image file name")
         light.add_argument("--light-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
                            help="one point light for every shot, in the mesh's frame")
+        light.add_argument("--flash", type=float, nargs=3, metavar=("DX", "DY", "DZ"),
+                           help="a flash on the camera for every shot: its offset in the camera frame "
+                                "(+x right, +y down, +z forward; world units)")
         tool.add_argument("--light-intensity", type=float, nargs=3, default=(1.0, 1.0, 1.0), metavar=("R", "G", "B"),
                           help="the manifest's light_intensity (default 1 1 1)")
         tool.add_argument("--name", help="object name (default: the mesh file's stem)")

@@ -74,6 +74,7 @@ class Light:
     intensity: np.ndarray  # (3,) float64, radiant intensity (point) or irradiance (directional)
     position: np.ndarray | None = None  # (3,)
     direction: np.ndarray | None = None  # (3,) unit
+    flash: np.ndarray | None = None  # (3,) a flash's offset in its camera's frame (kind "point", position set)
 
 
 @dataclass(frozen=True)
@@ -255,23 +256,31 @@ def _parse_matrix(check: Checker, value: Any, where: str) -> np.ndarray | None:
     return matrix
 
 
-def parse_light(check: Checker, obj: Any, where: str, default_intensity) -> Light | None:
-    """A manifest-v1 light object: ``position`` (point) or ``direction`` (directional).
+#: The light kinds of a manifest-v1 light object: its one key that says where the light is.
+LIGHT_KEYS = ("position", "direction", "flash")
+
+
+def parse_light(check: Checker, obj: Any, where: str, default_intensity, camera: Camera | None = None) -> Light | None:
+    """A manifest-v1 light object: ``position`` (point), ``direction`` (directional) or
+    ``flash`` (a point light fixed to the camera: its offset in the camera frame).
 
     Parameters
     ----------
     check : collects the problems, each prefixed with ``where``.
     obj : the parsed JSON value; default_intensity : the manifest's ``light_intensity`` (RGB).
+    camera : the shot's camera, which places a ``flash`` (None: a flash is a problem).
 
     Returns
     -------
-    Light, or None when ``obj`` has problems (they are in ``check``).
+    Light, or None when ``obj`` has problems (they are in ``check``). A flash is returned as the
+    point light it is: at ``camera_to_world(offset)``, in world units like the camera's pose.
     """
     if not isinstance(obj, dict):
         check.fail(where.rstrip("."), f"expected an object, got {obj!r}")
         return None
-    if ("position" in obj) == ("direction" in obj):
-        check.fail(where.rstrip("."), "needs exactly one of 'position' (point light) or 'direction' (directional light)")
+    if sum(key in obj for key in LIGHT_KEYS) != 1:
+        check.fail(where.rstrip("."), "needs exactly one of 'position' (point light), 'direction' (directional "
+                                      "light) or 'flash' (point light on the camera: offset in the camera frame)")
         return None
     intensity = default_intensity
     if "intensity" in obj:
@@ -287,6 +296,16 @@ def parse_light(check: Checker, obj: Any, where: str, default_intensity) -> Ligh
     if "position" in obj:
         position = check.vector(obj["position"], f"{where}position", 3)
         return None if position is None else Light("point", intensity, position=position)
+    if "flash" in obj:
+        offset = check.vector(obj["flash"], f"{where}flash", 3)
+        if offset is None:
+            return None
+        if not isinstance(camera, Camera):
+            check.fail(f"{where}flash", "needs the shot's valid camera: the offset is in its frame")
+            return None
+        from .conventions import flash_position
+
+        return Light("point", intensity, position=flash_position(camera.world_to_camera, offset), flash=offset)
     direction = check.vector(obj["direction"], f"{where}direction", 3)
     if direction is None:
         return None
@@ -351,7 +370,8 @@ def _parse_shot(check: Checker, obj: Any, index: int, folder: Path, default_inte
         return None
     n = len(check.problems)
     camera = parse_camera(check, check.require(obj, "camera", where), f"{where}camera.") if "camera" in obj else check.require(obj, "camera", where)
-    light = parse_light(check, obj["light"], f"{where}light.", default_intensity) if "light" in obj else check.require(obj, "light", where)
+    light = (parse_light(check, obj["light"], f"{where}light.", default_intensity, camera if isinstance(camera, Camera) else None)
+             if "light" in obj else check.require(obj, "light", where))
     exposure = 1.0
     if "exposure" in obj:
         exposure = check.number(obj["exposure"], f"{where}exposure", positive=True)

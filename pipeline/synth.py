@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from .brdf import lafortune
-from .conventions import look_at  # noqa: F401  (re-exported: synth, examples and tests place cameras with it)
+from .conventions import flash_position, look_at  # noqa: F401  (look_at re-exported: synth, examples and tests place cameras with it)
 from .geometry.mesh import vertex_normals
 from .imageio import convert_colour, write_image
 from .manifest import FORMAT, Camera, Light
 
 SHAPES = ("blob", "sphere", "two_spheres", "concave")
-LIGHTS = ("point", "directional")
+LIGHTS = ("point", "directional", "flash")
 
 #: The material library: name -> (rho_d RGB, lobe base c RGB (cxy = -c, cz = c: a forward
 #: lobe peaking at the mirror direction with value c^n), exponent n).
@@ -65,7 +65,8 @@ class SynthConfig:
     height: int = 128
     """Image height in pixels."""
     light: str = "point"
-    """'point' (a point light near each camera, 1/d^2 falloff) or 'directional'."""
+    """'point' (a point light near each camera, 1/d^2 falloff), 'directional' or 'flash' (a
+    point light on the camera, :data:`FLASH_OFFSET` in its frame, as a phone or a DSLR flash)."""
     noise: float = 0.01
     """Relative sensor noise of the training images: pixel *= 1 + noise * N(0, 1)."""
     brackets: int | None = None
@@ -247,6 +248,11 @@ def _view_directions(count: int, rng: np.random.Generator) -> np.ndarray:
     return dirs @ _rotation(rng.normal(size=3), rng.uniform(0, 2 * np.pi)).T
 
 
+#: A flash's offset from the lens in the camera frame, in units of the camera's distance to the
+#: object: 8 % above it (a DSLR's hot-shoe flash at 1.2 m is ~10 cm above the lens).
+FLASH_OFFSET = (0.0, -0.08, 0.0)
+
+
 def make_rig(config: SynthConfig, count: int, rng: np.random.Generator) -> list[tuple[Camera, Light]]:
     """Cameras around the object looking at it, each with a light near the camera but offset
     (by ~20 degrees seen from the object) so highlights and cast shadows appear."""
@@ -262,6 +268,9 @@ def make_rig(config: SynthConfig, count: int, rng: np.random.Generator) -> list[
         camera = Camera(config.width, config.height, f, f, config.width / 2.0, config.height / 2.0, w2c)
         if config.light == "point":
             light = Light("point", np.array(POINT_INTENSITY), position=light_pos)
+        elif config.light == "flash":
+            offset = np.asarray(FLASH_OFFSET, dtype=np.float64) * CAMERA_DISTANCE
+            light = Light("point", np.array(POINT_INTENSITY), position=flash_position(w2c, offset), flash=offset)
         else:
             light = Light("directional", np.array(DIRECTIONAL_IRRADIANCE),
                           direction=light_pos / np.linalg.norm(light_pos))
@@ -276,6 +285,8 @@ def _camera_json(camera: Camera) -> dict:
 
 
 def _light_json(light: Light) -> dict:
+    if light.flash is not None:
+        return {"flash": np.asarray(light.flash).tolist(), "intensity": light.intensity.tolist()}
     if light.kind == "point":
         return {"position": light.position.tolist(), "intensity": light.intensity.tolist()}
     return {"direction": light.direction.tolist(), "intensity": light.intensity.tolist()}

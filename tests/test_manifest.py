@@ -194,3 +194,32 @@ def test_light_intensity_override_and_default(small_capture):
     capture = load_manifest(small_capture)
     np.testing.assert_allclose(capture.shots[1].light.intensity, [1, 2, 3])
     np.testing.assert_allclose(capture.shots[0].light.intensity, [0.30, 0.29, 0.27])
+
+
+def test_flash_is_a_point_light_at_its_offset_in_the_camera_frame(small_capture, tmp_path, capsys):
+    """A flash 5 cm right of and 2 cm above the lens: world position = camera centre + 0.05 x the
+    camera's right axis - 0.02 x its down axis (a wrong frame, R instead of R^T or a missing t,
+    lands elsewhere)."""
+    _edit(small_capture, lambda d: [shot.__setitem__("light", {"flash": [0.05, -0.02, 0.0], "intensity": [1, 1, 1]})
+                                    for shot in d["shots"]])
+    capture = load_manifest(small_capture)
+    for shot in capture.shots:
+        rotation = shot.camera.world_to_camera[:3, :3]  # rows: the camera's right, down, forward axes in world
+        expected = shot.camera.centre + 0.05 * rotation[0] - 0.02 * rotation[1]
+        assert shot.light.kind == "point"
+        np.testing.assert_allclose(shot.light.position, expected, atol=1e-12)
+        np.testing.assert_allclose(shot.light.flash, [0.05, -0.02, 0.0])
+    _edit(small_capture, lambda d: d["shots"][1].__setitem__("light", {"flash": [0.05, 0.0], "position": [0, 0, 1]}))
+    _ingest_fails(small_capture, tmp_path, capsys, "shots[1].light", "'flash'")
+
+
+def test_synthetic_flash_capture_round_trips_its_flash(synthetic, tmp_path):
+    from pipeline.synth import CAMERA_DISTANCE, FLASH_OFFSET, SynthConfig
+
+    manifest = synthetic(SynthConfig(shots=3, heldout=1, width=32, height=32, light="flash", subdivisions=2))
+    assert all("flash" in shot["light"] for shot in json.loads(manifest.read_text())["shots"])
+    for shot in load_manifest(manifest).shots:
+        distance = np.linalg.norm(shot.light.position - shot.camera.centre)
+        assert distance == pytest.approx(np.linalg.norm(FLASH_OFFSET) * CAMERA_DISTANCE)
+        above = shot.camera.world_to_camera[:3, :3] @ (shot.light.position - shot.camera.centre)
+        np.testing.assert_allclose(above, np.asarray(FLASH_OFFSET) * CAMERA_DISTANCE, atol=1e-12)

@@ -115,3 +115,14 @@ def Path_name(path):
     from pathlib import Path
 
     return Path(path).name
+
+
+def test_flash_option_puts_a_flash_on_every_camera(capture, tmp_path):
+    original = load_manifest(capture, allow_outside_paths=True)
+    model = cio.write_colmap(original, tmp_path / "sparse")
+    out = tmp_path / "capture.json"
+    assert main(["import", "colmap", str(model), "--images", str(original.shots[0].image.parent), "--mesh",
+                 str(original.mesh), "--flash", "0", "-0.1", "0", "-o", str(out), "--allow-outside-paths"]) == 0
+    for shot in load_manifest(out, allow_outside_paths=True).shots:
+        offset = shot.camera.world_to_camera[:3, :3] @ (shot.light.position - shot.camera.centre)
+        np.testing.assert_allclose(offset, [0.0, -0.1, 0.0], atol=1e-9)

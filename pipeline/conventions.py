@@ -69,7 +69,7 @@ def flash_position(world_to_camera: np.ndarray, offset) -> np.ndarray:
     """World position (3,) of a light fixed to a camera at ``offset`` (3,) in the camera frame
     (+x right, +y down, +z forward): ``R^T (offset - t)``."""
     w = np.asarray(world_to_camera, dtype=np.float64)
-    return w[:3, :3].T @ (np.asarray(offset, dtype=np.float64) - w[:3, 3])
+    return camera_centre(w) + w[:3, :3].T @ np.asarray(offset, dtype=np.float64)
 
 
 def usd_camera_to_world(world_to_camera: np.ndarray) -> np.ndarray:

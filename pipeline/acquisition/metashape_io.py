@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .colmap_io import CaptureImportError, ImportedCapture, _relative, build_manifest, similarity_matrix
+from .colmap_io import (CaptureImportError, ImportedCapture, _model_pose, _relative, build_manifest, similarity_matrix,
+                        world_to_camera_in_mesh_frame)
 
 #: Calibration terms manifest v1 cannot hold: refused when not zero.
 UNSUPPORTED_TERMS = ("k4", "b2", "p3", "p4")
@@ -92,15 +93,9 @@ def chunk_matrix(chunk, where: str) -> np.ndarray:
 
 def world_to_camera(camera_to_chunk: np.ndarray, mesh_from_chunk: np.ndarray) -> np.ndarray:
     """The manifest's ``world_to_camera`` (4, 4) of a camera given camera-to-chunk, in the mesh
-    frame ``x_mesh = S x_chunk`` (S a similarity): rotation ``(R_S R_c)^T``, translation
-    ``-W t_S - s R_c^T t_c``."""
-    scale = np.cbrt(np.linalg.det(mesh_from_chunk[:3, :3]))
-    rotation = mesh_from_chunk[:3, :3] / scale
-    r_c, t_c = camera_to_chunk[:3, :3], camera_to_chunk[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = (rotation @ r_c).T
-    out[:3, 3] = -out[:3, :3] @ mesh_from_chunk[:3, 3] - scale * r_c.T @ t_c
-    return out
+    frame ``x_mesh = S x_chunk`` (S a similarity): the inverse pose, through the same similarity
+    as a COLMAP model's (:func:`colmap_io.world_to_camera_in_mesh_frame`)."""
+    return world_to_camera_in_mesh_frame(np.linalg.inv(camera_to_chunk), mesh_from_chunk)
 
 
 def _image_for(label: str, images_dir: Path) -> Path | None:
@@ -196,12 +191,9 @@ def write_metashape(capture, path, world_from_chunk=None, chunk_label: str = "Ch
                  "k1": k1, "k2": k2, "k3": k3, "p1": p2, "p2": p1}
         for tag, value in terms.items():
             ET.SubElement(calibration, tag).text = repr(float(value))
-        # camera_to_chunk: invert world_to_camera (rigid), then world -> chunk (the similarity's inverse)
-        w = np.asarray(c.world_to_camera, dtype=np.float64)
-        r_c = rotation.T @ w[:3, :3].T
-        t_c = rotation.T @ (-w[:3, :3].T @ w[:3, 3] - translation) / scale
-        matrix = np.eye(4)
-        matrix[:3, :3], matrix[:3, 3] = r_c, t_c
+        # camera_to_chunk: the inverse of the camera's pose in chunk coordinates (colmap_io's
+        # model pose, the chunk playing the model)
+        matrix = np.linalg.inv(_model_pose(np.asarray(c.world_to_camera, dtype=np.float64), world_from_chunk))
         camera = ET.SubElement(cameras, "camera", id=str(index), sensor_id=str(index), label=Path(shot.image).stem)
         ET.SubElement(camera, "transform").text = " ".join(repr(float(x)) for x in matrix.ravel())
     transform = ET.SubElement(chunk, "transform")

@@ -11,9 +11,10 @@ parallel; a task's stage uses the worker's threads (numba) and samples shots in-
   nothing that finished. The outputs are ``svbrdf run``'s: the same stage configs, and the
   execution fields that differ (threads, processes) are not part of any digest.
 - **Isolated failures**: a task returns its error instead of raising, so a stage error is never
-  retried and the object's later tasks pass it on; a worker that dies (e.g. killed at its memory
-  limit) has its task retried once by the scheduler (``distributed.scheduler.allowed-failures``
-  = 1), then the object is reported. The other objects go on.
+  retried and the object's later tasks pass it on. A task whose process dies (killed at the
+  worker's memory limit, see :class:`MainThreadExecutor`, or killed from outside) is retried
+  once by the scheduler (``retries=1``; a lost worker: ``distributed.scheduler.allowed-failures``
+  = 1), then its object is reported with the stage and the reason. The other objects go on.
 - **Main threads**: a Dask worker runs tasks in threads, and a stage run outside a process's
   main thread has corrupted the heap here (a glibc abort when the process ends, after the
   lumitexels stage: reproduced with a plain ``threading.Thread``, no Dask; the library at fault
@@ -80,19 +81,37 @@ def find_captures(paths) -> list[Path]:
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
+class MemoryLimitExceeded(MemoryError):
+    """A stage child killed by its worker's memory limit (its task is retried once, then its
+    object is reported with this message)."""
+
+
 class MainThreadExecutor:
     """A ``concurrent.futures`` executor that runs each task in the main thread of one child
     process (spawned, so it shares no state with the worker's threads), started again when a
-    task kills it: the task then fails with ``BrokenProcessPool`` and the scheduler retries it
-    once (``retries=1``). ``memory_limit`` bytes (0: none) caps the child's address space, so an
-    object that needs more fails with a MemoryError, reported, instead of taking the machine.
-    ``environment``: the thread variables of :data:`THREAD_VARIABLES` the child starts with
-    (None: unset)."""
+    task kills it: the task then fails and the scheduler retries it once (``retries=1``).
+
+    Dask's nanny watches only its worker's own memory, not the worker's children, so this
+    executor applies the worker's limit to its child the nanny's way: a child whose resident
+    memory (with its own children) passes ``distributed.worker.memory.terminate`` (95 %) of
+    ``memory_limit`` bytes (0: none) is killed, and its task fails with
+    :class:`MemoryLimitExceeded`. ``environment``: the thread variables of
+    :data:`THREAD_VARIABLES` the child starts with (None: unset)."""
+
+    #: Seconds between two looks at the child's memory (the nanny's monitor looks every 0.1 s).
+    POLL = 0.1
 
     def __init__(self, memory_limit: int = 0, threads: int = 1, environment: dict | None = None):
-        self.memory_limit, self.threads = int(memory_limit), int(threads)
+        import threading
+
+        import dask
+
+        self.memory_limit, self.threads = int(memory_limit or 0), int(threads)
+        self.terminate_at = self.memory_limit * float(dask.config.get("distributed.worker.memory.terminate") or 1.0)
         self.environment = dict(environment or {})
         self._pool = None
+        self._killed: str | None = None  # why the watchdog killed the current child
+        self._busy = threading.Event()
 
     def _fresh_pool(self):
         import multiprocessing
@@ -105,26 +124,65 @@ class MainThreadExecutor:
             else:
                 os.environ[name] = self.environment[name]
         return ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_child_init,
-                                   initargs=(self.memory_limit, self.threads))
+                                   initargs=(self.threads,))
 
     def submit(self, fn, *args, **kwargs):
+        from concurrent.futures import Future
+
         if self._pool is None or getattr(self._pool, "_broken", False):
             self._pool = self._fresh_pool()
-        return self._pool.submit(fn, *args, **kwargs)
+            self._killed = None
+        if self.terminate_at > 0 and not hasattr(self, "_watchdog"):
+            import threading
+
+            self._watchdog = threading.Thread(target=self._watch, name="svbrdf-memory-watchdog", daemon=True)
+            self._watchdog.start()
+        inner, outer = self._pool.submit(fn, *args, **kwargs), Future()
+        self._busy.set()
+
+        def relay(done):
+            self._busy.clear()
+            if self._killed and done.exception() is not None:
+                outer.set_exception(MemoryLimitExceeded(self._killed))
+            elif done.exception() is not None:
+                outer.set_exception(done.exception())
+            else:
+                outer.set_result(done.result())
+
+        inner.add_done_callback(relay)
+        return outer
+
+    def _watch(self) -> None:
+        """Kill the child when its memory passes :attr:`terminate_at` (runs in a daemon thread)."""
+        import psutil
+        from dask.utils import format_bytes
+
+        worker = psutil.Process()
+        while True:
+            self._busy.wait()
+            time.sleep(self.POLL)
+            for pid in list(getattr(self._pool, "_processes", None) or {}):
+                try:  # the worker's own memory counts too: the limit is the worker's
+                    child = psutil.Process(pid)
+                    resident = sum(p.memory_info().rss for p in [worker, child, *child.children(recursive=True)])
+                except psutil.Error:
+                    continue
+                if resident > self.terminate_at:
+                    self._killed = (f"killed at the memory limit: the worker and its stage process used "
+                                    f"{format_bytes(resident)}, over {self.terminate_at / self.memory_limit:.0%} "
+                                    f"of the worker's {format_bytes(self.memory_limit)}")
+                    log.warning("batch: %s", self._killed)
+                    child.kill()
 
     def shutdown(self, wait: bool = True, **kwargs) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=wait, cancel_futures=True)
 
 
-def _child_init(memory_limit: int, threads: int) -> None:
-    """A stage child's set-up: its memory cap and its thread count (numba's kernels)."""
+def _child_init(threads: int) -> None:
+    """A stage child's set-up: its thread count (numba's kernels)."""
     global _CHILD_THREADS
     _CHILD_THREADS = max(1, threads)
-    if memory_limit > 0:
-        import resource
-
-        resource.setrlimit(resource.RLIMIT_AS, (memory_limit, memory_limit))
 
 
 #: Threads of this stage child (set by :func:`_child_init`; 1 elsewhere).
@@ -141,15 +199,18 @@ def thread_environment() -> dict:
 
 
 class StageChildren(WorkerPlugin):
-    """A Dask worker plugin: the worker's ``"stages"`` executor, a :class:`MainThreadExecutor`."""
+    """A Dask worker plugin: the worker's ``"stages"`` executor, a :class:`MainThreadExecutor`
+    held to the worker's own memory limit (``--memory-limit`` of a LocalCluster, or what a
+    studio's ``dask worker --memory-limit`` says)."""
 
     name = "svbrdf-stage-children"
 
-    def __init__(self, memory_limit: int, threads: int, environment: dict):
-        self.memory_limit, self.threads, self.environment = memory_limit, threads, environment
+    def __init__(self, threads: int, environment: dict):
+        self.threads, self.environment = threads, environment
 
     def setup(self, worker) -> None:
-        worker.executors["stages"] = MainThreadExecutor(self.memory_limit, self.threads, self.environment)
+        limit = getattr(worker.memory_manager, "memory_limit", None) or 0
+        worker.executors["stages"] = MainThreadExecutor(limit, self.threads, self.environment)
 
     def teardown(self, worker) -> None:
         worker.executors["stages"].shutdown(wait=False)
@@ -253,7 +314,9 @@ class BatchOptions:
     threads_per_worker: int = 1
     """Threads per LocalCluster worker (a stage's numba kernels use them)."""
     memory_limit: str = "auto"
-    """Per-worker memory limit of the LocalCluster (Dask's syntax: "4GB", "auto")."""
+    """Per-worker memory limit of the LocalCluster (Dask's syntax: "4GB"; "auto": the machine's
+    memory shared out). A worker's stage process with the worker above 95 % of it is killed
+    (:class:`MainThreadExecutor`). A remote scheduler's workers keep their own limits."""
     preset: str | None = None
     """A preset for every object (docs/presets.md)."""
     overrides: dict = field(default_factory=dict)
@@ -266,7 +329,6 @@ def _cluster(options: BatchOptions):
     """``(client, cluster or None)``: connected to the scheduler, or to a new LocalCluster;
     every worker gets its stage child (:class:`StageChildren`)."""
     import dask
-    from dask.utils import parse_bytes
     from distributed import Client, LocalCluster
 
     if not options.verbose:  # Dask's INFO lines (workers, nannies, comms) would drown the progress
@@ -284,15 +346,12 @@ def _cluster(options: BatchOptions):
     threads = max(1, options.threads_per_worker)
     if options.scheduler:
         client, cluster = Client(options.scheduler), None
-        limit = 0 if options.memory_limit == "auto" else parse_bytes(options.memory_limit)
     else:
         workers = options.workers or max(1, (os.cpu_count() or 1) // threads)
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, memory_limit=options.memory_limit,
                                processes=True, dashboard_address=":0")
         client = Client(cluster)
-        limit = int(cluster.workers[next(iter(cluster.workers))].memory_manager.memory_limit or 0) \
-            if options.memory_limit != "auto" else 0
-    client.register_plugin(StageChildren(limit, threads, {name: os.environ.get(name) for name in THREAD_VARIABLES}))
+    client.register_plugin(StageChildren(threads, thread_environment()))
     return client, cluster
 
 
@@ -357,8 +416,8 @@ def run_batch(paths, out, options: BatchOptions = BatchOptions(), progress: bool
                 continue
             try:
                 results.append(chain[-1].result())
-            except Exception as error:  # noqa: BLE001  (its task crashed its worker twice: KilledWorker)
-                results.append({"ok": False, "error": f"worker lost: {error}", "manifest": str(manifest)})
+            except Exception as error:  # noqa: BLE001  (its task crashed twice: a retry failed too)
+                results.append(_crashed(chain, error, manifest))
     finally:
         client.close()
         if cluster is not None:
@@ -366,6 +425,16 @@ def run_batch(paths, out, options: BatchOptions = BatchOptions(), progress: bool
     summary = _summary(manifests, results, time.perf_counter() - start, dashboard)
     write_summary(out, summary)
     return summary
+
+
+def _crashed(chain: list, error: Exception, manifest: Path) -> dict:
+    """The result of an object whose task raised (its process killed twice): the stage that
+    crashed, why, and what the tasks before it had found."""
+    failed = next((i for i, f in enumerate(chain) if f.status == "error"), len(chain) - 1)
+    stage = chain[failed].key.split("-", 1)[0]
+    previous = chain[failed - 1].result() if failed > 0 else {}
+    why = str(error) if isinstance(error, MemoryLimitExceeded) else f"its process died ({type(error).__name__}: {error})"
+    return {**previous, "ok": False, "error": f"{stage}: {why}", "manifest": str(manifest)}
 
 
 def _duplicate_names(manifests: list[Path]) -> dict:

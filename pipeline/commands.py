@@ -397,7 +397,9 @@ def add_commands(commands, common) -> None:
     sub.add_argument("--scheduler", help="a running Dask scheduler (tcp://HOST:8786); default: a LocalCluster")
     sub.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
     sub.add_argument("--threads-per-worker", type=int, default=1, help="threads per worker (default 1)")
-    sub.add_argument("--memory-limit", default="auto", help="memory per worker, Dask syntax (\"4GB\"; default auto)")
+    sub.add_argument("--memory-limit", default="auto", help="LocalCluster memory per worker, Dask syntax (\"4GB\"; default auto: the machine's "
+                          "memory shared out); a worker's stage process killed above 95%% of it is retried once, "
+                          "then its object reported. A remote scheduler's workers keep their own limits")
     sub.add_argument("--preset", choices=tuple(PRESETS), help="a preset for every object")
     sub.add_argument("--materials", type=int, help="fit materials for every object (default: automatic)")
     sub.add_argument("--lobes", help="fit lobes for every object (1, 2 or auto)")

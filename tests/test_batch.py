@@ -1,10 +1,17 @@
-"""``svbrdf batch``: five objects on a two-worker LocalCluster, end to end: the good ones as
-``svbrdf run`` makes them (byte for byte), broken captures reported by name with ingest's own
-messages, a second run that redoes nothing, and the summary files."""
+"""``svbrdf batch``: five objects on a two-worker LocalCluster, end to end: a first batch
+killed (SIGKILL to its process group) half-way, a second one that finishes without re-running a
+committed stage, the good objects as ``svbrdf run`` makes them (byte for byte), broken captures
+reported by name with ingest's own messages, a third run that redoes nothing, the summary
+files; and a stage process over its worker's memory limit killed and reported."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +60,8 @@ def test_batch_runs_objects_isolates_failures_and_resumes(tmp_path, synthetic, c
     expected = {m.parent.name: _ingest_error(m, tmp_path / "ingest", capsys) for m in (no_mesh, truncated, wrong_size)}
 
     out = tmp_path / "out"
+    committed = _kill_half_way(captures, out, [m.parent.name for m in good])
+    assert committed, "the batch was killed before it committed a stage"
     assert main(["batch", str(captures), "-o", str(out), "--workers", "2"]) == 1
     err = capsys.readouterr().err
     summary = json.loads((out / "batch.json").read_text())
@@ -70,6 +79,12 @@ def test_batch_runs_objects_isolates_failures_and_resumes(tmp_path, synthetic, c
     index = (out / "index.html").read_text()
     assert "object_0" in index and "no_mesh" in index and "report.html" in index
 
+    # What the killed batch had committed was not run again (nor its layer rewritten).
+    for (name, stage), mtime in committed.items():
+        assert status[name]["stages"][stage] == "skipped", (name, stage)
+        assert (out / name / f"{stage}.usda").stat().st_mtime_ns == mtime, (name, stage)
+    assert any(s == "ran" for o in good for s in status[o.parent.name]["stages"].values())
+
     # The same objects alone through `svbrdf run`: the same bytes.
     assert main(["-q", "run", str(good[0]), "-o", str(tmp_path / "alone")]) == 0
     for part in ("maps", "data"):
@@ -84,6 +99,30 @@ def test_batch_runs_objects_isolates_failures_and_resumes(tmp_path, synthetic, c
     for manifest in good:
         ran = [stage for stage, s in again[manifest.parent.name]["stages"].items() if s == "ran"]
         assert ran == [], ran
+
+
+def _committed(out: Path, names: list[str]) -> dict:
+    """{(object, stage): mtime_ns} of the committed stage layers of objects ``names``."""
+    from pipeline.runner import ObjectFolder
+
+    folders = [ObjectFolder(out / name) for name in names if (out / name).is_dir()]
+    return {(f.name, s): f.layer(s).stat().st_mtime_ns for f in folders for s in f.done_stages()}
+
+
+def _kill_half_way(captures: Path, out: Path, names: list[str]) -> dict:
+    """Start ``svbrdf batch`` in a process group of its own, SIGKILL the group (client,
+    scheduler, nannies, workers, stage children) once the good objects have committed about
+    half their stages, and return what was committed then."""
+    batch = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "-q", "batch", str(captures), "-o", str(out),
+                              "--workers", "2"], start_new_session=True,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while batch.poll() is None and len(_committed(out, names)) < 3 * len(names) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert batch.poll() is None, "the batch ended before it could be killed half-way"
+    os.killpg(batch.pid, signal.SIGKILL)
+    batch.wait()
+    return _committed(out, names)
 
 
 def test_find_captures_takes_manifests_object_folders_and_folders_of_them(tmp_path):
@@ -116,3 +155,22 @@ def test_two_captures_of_one_name_cannot_share_its_folder(tmp_path):
     paths[-1].write_text("not json")  # left to ingest, which names the problem
     duplicates = _duplicate_names(paths)
     assert list(duplicates) == [paths[2]] and "'pot'" in duplicates[paths[2]] and str(paths[0]) in duplicates[paths[2]]
+
+
+def test_a_stage_child_over_the_memory_limit_is_killed_and_the_next_task_gets_a_new_one():
+    import dask
+    import psutil
+
+    from pipeline.batch import MainThreadExecutor, MemoryLimitExceeded
+
+    # The limit is the worker's (here: this process's memory counts): room for ~400 MB more.
+    fraction = float(dask.config.get("distributed.worker.memory.terminate"))
+    executor = MainThreadExecutor(int((psutil.Process().memory_info().rss + 400e6) / fraction))
+    try:
+        with pytest.raises(MemoryLimitExceeded, match="killed at the memory limit"):
+            executor.submit(np.ones, 250_000_000).result(timeout=120)  # 2 GB
+        assert executor.submit(sum, [1, 2]).result(timeout=120) == 3
+        small = executor.submit(np.ones, 1000).result(timeout=120)  # under the limit: untouched
+        assert small.shape == (1000,)
+    finally:
+        executor.shutdown()

@@ -52,6 +52,13 @@ Held-out shots (automatic |M| only)
     on the other shots, and the result is the state along the way (1, 2, ... clusters) with the
     fewest clusters whose held-out error is within ``validation_margin`` (relative) of the
     lowest.
+    The sum is fragile: on the blob 97-99 % of it comes from the 5 % of lumitexels with the
+    brightest held-out samples (highlights), and at density 0.25 (or a 1-px silhouette margin)
+    it keeps 1 cluster, which relights at 2.6 where 5 clusters give 0.88 (0.69 with the margin).
+    Tried without a fix for every capture: each lumitexel's error bounded by its signal
+    energy (the margin case then takes 3 clusters, but synthetic twins take 1), and the
+    relative error min(e / signal, 1) (the density case takes 4, but the DiLiGenT ball 7).
+    What is left is scoring the states as the asset predicts (clusters + projection).
 """
 from __future__ import annotations
 

@@ -206,6 +206,16 @@ def _batch(args) -> int:
                                ("lumitexels", "density", args.density)):
         if value is not None:
             overrides.setdefault(stage, {})[name] = value
+    if args.emit_openjd:
+        from .batch import find_captures
+        from .openjd import write_bundles
+
+        bundles = write_bundles(find_captures(args.captures), args.output, args.emit_openjd, args.preset, overrides,
+                                svbrdf=args.openjd_svbrdf)
+        print(f"wrote {len(bundles)} OpenJD job bundles under {args.emit_openjd} "
+              f"(run one: openjd run {bundles[0] / 'template.json'} -p file://{bundles[0] / 'parameters.json'} "
+              "--step report --run-dependencies)")
+        return 0
     options = BatchOptions(scheduler=args.scheduler, workers=args.workers, threads_per_worker=args.threads_per_worker,
                            memory_limit=args.memory_limit, preset=args.preset, overrides=overrides,
                            verbose=bool(args.verbose))
@@ -400,6 +410,11 @@ def add_commands(commands, common) -> None:
     sub.add_argument("--memory-limit", default="auto", help="LocalCluster memory per worker, Dask syntax (\"4GB\"; default auto: the machine's "
                           "memory shared out); a worker's stage process killed above 95%% of it is retried once, "
                           "then its object reported. A remote scheduler's workers keep their own limits")
+    sub.add_argument("--emit-openjd", type=Path, metavar="DIR",
+                     help="write one Open Job Description job bundle per object under DIR (a farm runs them, "
+                          "e.g. Deadline Cloud; openjd run locally) instead of running the batch")
+    sub.add_argument("--openjd-svbrdf", default="svbrdf", metavar="COMMAND",
+                     help="the svbrdf command the bundles call on the farm's machines (default: svbrdf)")
     sub.add_argument("--preset", choices=tuple(PRESETS), help="a preset for every object")
     sub.add_argument("--materials", type=int, help="fit materials for every object (default: automatic)")
     sub.add_argument("--lobes", help="fit lobes for every object (1, 2 or auto)")

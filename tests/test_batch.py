@@ -174,3 +174,44 @@ def test_a_stage_child_over_the_memory_limit_is_killed_and_the_next_task_gets_a_
         assert small.shape == (1000,)
     finally:
         executor.shutdown()
+
+
+@pytest.mark.parametrize("preset", [None, "seed", "sparse", "lightstage"])
+def test_every_preset_becomes_stage_flags_that_read_back_the_same(preset):
+    from pipeline.api import stage_configs
+    from pipeline.openjd import job_template
+    from pipeline.runner import available_stages
+
+    openjd = pytest.importorskip("openjd.model")
+    configs = stage_configs(preset, fit={"materials": 3}, lumitexels={"density": 0.5})
+    template = job_template(configs, available_stages())  # stage_flags raises on a value it cannot carry
+    openjd.decode_job_template(template=template)
+    steps = {step["name"]: step for step in template["steps"]}
+    assert list(steps)[0] == "ingest" and list(steps)[-1] == "report"
+    assert steps["fit"]["dependencies"] == [{"dependsOn": "lumitexels"}]
+    args = steps["fit"]["script"]["actions"]["onRun"]["args"]
+    assert args[args.index("--materials") + 1] == "3"
+
+
+@pytest.mark.e2e
+def test_an_openjd_bundle_run_by_openjd_makes_what_svbrdf_run_makes(tmp_path, synthetic, capsys):
+    openjd = Path(sys.executable).with_name("openjd")
+    if not openjd.is_file():
+        pytest.skip("openjd-cli is not installed (the dev extra)")
+    manifest = _object(synthetic, tmp_path / "captures", "farmed", 3)
+    options = ["--materials", "2", "--preset", "sparse"]
+    assert main(["batch", str(manifest), "-o", str(tmp_path / "out"), "--emit-openjd", str(tmp_path / "jobs"),
+                 "--openjd-svbrdf", str(Path(sys.executable).with_name("svbrdf")), *options]) == 0
+    bundle = tmp_path / "jobs" / "farmed"
+    assert {p.name for p in bundle.iterdir()} == {"template.json", "parameter_values.json", "parameters.json"}
+    assert not (tmp_path / "out").exists()  # nothing ran
+    subprocess.run([str(openjd), "run", str(bundle / "template.json"), "-p", f"file://{bundle / 'parameters.json'}",
+                    "--step", "report", "--run-dependencies"], check=True, capture_output=True)
+    assert (tmp_path / "out" / "farmed" / "report.html").is_file()
+    assert main(["-q", "run", str(manifest), "-o", str(tmp_path / "alone"), *options]) == 0
+    for part in ("maps", "data"):
+        files = sorted(p for p in (tmp_path / "alone" / "farmed" / part).rglob("*") if p.is_file())
+        assert files
+        for path in files:
+            twin = tmp_path / "out" / "farmed" / path.relative_to(tmp_path / "alone" / "farmed")
+            assert twin.read_bytes() == path.read_bytes(), path

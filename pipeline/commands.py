@@ -1,4 +1,4 @@
-"""The ``svbrdf`` commands beyond the stages: render, evaluate, synth, report and demo.
+"""The ``svbrdf`` commands beyond the stages: render, evaluate, export, view, synth, report and demo.
 
 Thin: each parses its options and calls one library function. Also the one-line print of a
 stage's result that every command running stages uses (:func:`print_result`). Imports nothing
@@ -305,9 +305,40 @@ def _export(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- view
+def _view(args) -> int:
+    import tempfile
+    import time
+
+    from .viewer.bundle import shots_from_manifest, write_bundle
+    from .viewer.server import start_server, url_of
+
+    asset = _asset_file(args.asset)
+    shots = [shot for manifest in args.shots or () for shot in shots_from_manifest(manifest)]
+    if args.static is not None:
+        page = write_bundle(asset, args.static, shots)
+        print(f"wrote {page} (serve the folder with any web server; the page reads its files over HTTP)")
+        return 0
+    with tempfile.TemporaryDirectory(prefix="svbrdf-view-") as folder:
+        write_bundle(asset, folder, shots)
+        try:
+            server = start_server(folder, args.port, args.host)
+        except OSError as error:  # the address is taken: an input error (--port), one line
+            raise ValueError(str(error)) from None
+        print(f"viewer of {asset} at {url_of(server)}  (Ctrl-C to stop)", flush=True)
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            print("stopped")
+        finally:
+            server.shutdown()
+    return 0
+
+
 # --------------------------------------------------------------------------- registration
 def add_commands(commands, common) -> None:
-    """Register render, evaluate, export, report, synth, precompile and demo on the ``svbrdf`` parser."""
+    """Register render, evaluate, export, view, report, synth, precompile and demo on the ``svbrdf`` parser."""
     sub = commands.add_parser("render", help="render an asset under a camera and light (linear EXR)")
     sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
     sub.add_argument("--camera", type=Path, help="JSON file with a manifest-v1 camera object (width, height, fx, fy, cx, cy, world_to_camera)")
@@ -342,6 +373,19 @@ def add_commands(commands, common) -> None:
     sub.add_argument("--spp", type=int, default=64, help="mitsuba: samples per pixel of the shot scenes (default 64)")
     common(sub)
     sub.set_defaults(handler=_export)
+
+    sub = commands.add_parser("view", help="relight the asset's own SVBRDF in a web browser (WebGL2)",
+                              description="Serve (or write, with --static) a page that evaluates the asset's "
+                                          "Lafortune SVBRDF per pixel under a light you move (docs/viewer.md).")
+    sub.add_argument("asset", type=Path, help="the asset's USD file or object folder")
+    sub.add_argument("--port", type=int, default=8000, help="port on --host to serve on (default 8000; 0: any free port)")
+    sub.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)")
+    sub.add_argument("--static", type=Path, metavar="OUT_DIR",
+                     help="write the page and its files to OUT_DIR and exit (to publish on any web server)")
+    sub.add_argument("--shots", type=Path, action="append", metavar="MANIFEST",
+                     help="a manifest v1 (e.g. heldout.json) whose cameras and lights the page can jump to; repeatable")
+    common(sub)
+    sub.set_defaults(handler=_view)
 
     sub = commands.add_parser("report", help="write OUT/<name>/report.html (figures, maps, relighting)")
     sub.add_argument("object", type=Path, help="object folder OUT/<name>")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import pipeline
@@ -27,6 +28,8 @@ BALL_BOUND = 0.09
 #: (blob) and 0.003 (ball) mean at 64 spp against 8 x 8 supersampling; here against evaluate's
 #: 2 x 2, whose own sampling noise is most of the difference.
 MITSUBA_BOUND = 0.03
+#: The browser viewer against this renderer (issue 16); measured ~0.004 (blob) and ~0.002 (ball).
+VIEWER_BOUND = 0.05
 
 
 def _relight(manifest, heldout, out, **configs):
@@ -63,6 +66,45 @@ def _mitsuba_against_renderer(result, heldout, out, capsys, label):
     assert max(errors) <= MITSUBA_BOUND
 
 
+def _viewer_against_renderer(result, heldout, out, capsys, label, shots=(0, 1, 2)):
+    """Issue 16's check: the browser viewer (headless Chromium, WebGL2 on SwiftShader) opened at
+    held-out shots' cameras and lights against this renderer, same exposure, both clipped at 1;
+    the fallback view against the renderer's UsdPreviewSurface GGX on the first shot. Returns the
+    reason when no browser is available (the caller skips with it after its other checks)."""
+    from pipeline.evaluate import relight_error
+    from pipeline.manifest import load_manifest
+    from pipeline.render.asset import load_asset, load_preview
+    from pipeline.render.renderer import Geometry, render
+    from pipeline.viewer.browser import open_viewer, unavailable_reason
+    from pipeline.viewer.bundle import shots_from_manifest, write_bundle
+
+    reason = unavailable_reason()
+    if reason:
+        return f"no browser for the viewer check: {reason}"
+    asset_path = result["asset"]
+    folder = write_bundle(asset_path, out / "viewer", shots_from_manifest(heldout)).parent
+    scene = json.loads((folder / "scene.json").read_text())
+    first_heldout = len(scene["shots"]) - len(load_manifest(heldout, check_images=False).shots)
+    asset, preview = load_asset(asset_path), load_preview(asset_path)
+    geometry = Geometry.from_asset(asset)
+    errors = {}
+    with open_viewer(folder) as page:
+        for k, mode in [(k, "svbrdf") for k in shots] + [(shots[0], "preview")]:
+            shot = load_manifest(heldout, check_images=False).shots[k]
+            reference = render(asset if mode == "svbrdf" else preview, shot.camera, shot.light, supersampling=1,
+                               geometry=geometry)
+            exposed = reference.image * shot.exposure
+            stops = float(np.log2(0.8 / np.percentile(exposed[reference.coverage].max(axis=1), 99)))
+            page.goto(f"shot={first_heldout + k}&exposure={stops}&mode={mode}")
+            expected = np.clip(exposed * 2.0 ** stops, 0.0, 1.0)
+            errors[f"{mode} {k}"] = relight_error(page.canvas_linear(), expected, reference.coverage)
+    with capsys.disabled():
+        print(f"{label}: browser viewer against this renderer: "
+              + ", ".join(f"{name} {error:.4f}" for name, error in errors.items()))
+    assert max(errors.values()) <= VIEWER_BOUND
+    return None
+
+
 def _print(label, result, capsys):
     with capsys.disabled():
         per_shot = " ".join(f"{s['relight_error']:.3f}" for s in result["shots"])
@@ -75,7 +117,10 @@ def test_blob_relighting(blob_dir, tmp_path, capsys):
     _print("blob (|M|=3)", result, capsys)
     assert len(result["shots"]) == 8
     assert result["mean_relight_error"] <= BLOB_BOUND
+    no_browser = _viewer_against_renderer(result, blob_dir / "heldout.json", tmp_path, capsys, "blob")
     _mitsuba_against_renderer(result, blob_dir / "heldout.json", tmp_path, capsys, "blob")
+    if no_browser:
+        pytest.skip(no_browser)
 
 
 def test_ball_relighting(ball_dir, tmp_path, capsys):
@@ -85,4 +130,7 @@ def test_ball_relighting(ball_dir, tmp_path, capsys):
     assert len(result["shots"]) == 16
     assert fit["clusters"] == 1  # before the held-out cap: 4 clusters, relighting 0.186
     assert result["mean_relight_error"] <= BALL_BOUND
+    no_browser = _viewer_against_renderer(result, ball_dir / "heldout.json", tmp_path, capsys, "DiLiGenT ball")
     _mitsuba_against_renderer(result, ball_dir / "heldout.json", tmp_path, capsys, "DiLiGenT ball")
+    if no_browser:
+        pytest.skip(no_browser)

@@ -1,0 +1,5 @@
+"""The viewer tests build their assets with the render tests' asset writer."""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render"))

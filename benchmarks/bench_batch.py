@@ -52,22 +52,18 @@ def make_capture(folder: Path, name: str, seed: int, **settings) -> Path:
 
 
 def same_bytes(a: Path, b: Path) -> bool:
-    for part in ("maps", "data"):
-        for path in (a / part).rglob("*"):
-            if path.is_file() and (b / path.relative_to(a)).read_bytes() != path.read_bytes():
-                return False
-    return True
+    from pipeline.runner import ObjectFolder
+
+    return not ObjectFolder(a).differing_outputs(ObjectFolder(b))
 
 
 def committed_layers(out: Path) -> dict:
     """{(object, stage): the layer's mtime_ns} of every committed stage layer under ``out``."""
     from pipeline.runner import ObjectFolder
 
-    layers = {}
-    for folder in sorted(p for p in out.iterdir() if p.is_dir()) if out.is_dir() else []:
-        for stage in ObjectFolder(folder).done_stages():
-            layers[(folder.name, stage)] = ObjectFolder(folder).layer(stage).stat().st_mtime_ns
-    return layers
+    folders = sorted(p for p in out.iterdir() if p.is_dir()) if out.is_dir() else []
+    return {(folder.name, stage): mtime for folder in folders
+            for stage, mtime in ObjectFolder(folder).committed_layers().items()}
 
 
 def batch_command(captures: Path, out: Path, workers: int | None, *extra: str) -> list[str]:

@@ -452,7 +452,7 @@ def add_commands(commands, common) -> None:
     sub.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
     sub.add_argument("--threads-per-worker", type=int, default=1, help="threads per worker (default 1)")
     sub.add_argument("--memory-limit", default="auto", help="LocalCluster memory per worker, Dask syntax (\"4GB\"; default auto: the machine's "
-                          "memory shared out); a worker's stage process killed above 95%% of it is retried once, "
+                          "memory shared out); a worker's stage process killed above Dask's distributed.worker.memory.terminate share of it (95%% by default) is retried once, "
                           "then its object reported. A remote scheduler's workers keep their own limits")
     sub.add_argument("--emit-openjd", type=Path, metavar="DIR",
                      help="write one Open Job Description job bundle per object under DIR (a farm runs them, "

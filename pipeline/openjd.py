@@ -27,8 +27,11 @@ from pathlib import Path
 SPECIFICATION = "jobtemplate-2023-09"
 
 
-def stage_flags(stage: str, config) -> list[str]:
+def stage_flags(stage: str, config, parser=None) -> list[str]:
     """The command-line flags of ``svbrdf <stage>`` that give ``config`` from the stage's defaults.
+
+    ``parser``: the ``svbrdf`` argument parser the flags are read back through (built here when
+    None; :func:`job_template` builds it once for all stages).
 
     Raises
     ------
@@ -52,7 +55,8 @@ def stage_flags(stage: str, config) -> list[str]:
             flags += [option, ",".join(map(str, value))]
         else:
             flags += [option, str(value)]
-    parsed = config_from_args(type(config), build_parser().parse_args([stage, "OBJECT", *flags]))
+    parser = parser or build_parser()
+    parsed = config_from_args(type(config), parser.parse_args([stage, "OBJECT", *flags]))
     for field in dataclasses.fields(config):
         if not is_execution_field(field) and getattr(parsed, field.name) != getattr(config, field.name):
             raise BatchError(f"{stage}.{field.name} = {getattr(config, field.name)!r} cannot be written as a flag of "
@@ -63,8 +67,10 @@ def stage_flags(stage: str, config) -> list[str]:
 def job_template(configs: dict, stages: list[str]) -> dict:
     """The OpenJD job template of one object: parameters and one step per stage."""
     from .api import INGEST_STAGES
+    from .cli import build_parser
 
     folder = "{{Param.OutputFolder}}/{{Param.ObjectName}}"
+    parser = build_parser()
 
     def step(name: str, args: list[str], after: str | None) -> dict:
         body = {"name": name,
@@ -76,7 +82,7 @@ def job_template(configs: dict, stages: list[str]) -> dict:
     steps = [step("ingest", ["ingest", "{{Param.CaptureManifest}}", "-o", "{{Param.OutputFolder}}"], None)]
     for stage in stages:
         if stage not in INGEST_STAGES:
-            steps.append(step(stage, [stage, folder, *stage_flags(stage, configs[stage])], steps[-1]["name"]))
+            steps.append(step(stage, [stage, folder, *stage_flags(stage, configs[stage], parser)], steps[-1]["name"]))
     steps.append(step("report", ["report", folder], steps[-1]["name"]))
     return {
         "specificationVersion": SPECIFICATION,

@@ -156,6 +156,18 @@ class ObjectFolder:
     def done_stages(self) -> list[str]:
         return [name for name in STAGE_ORDER if self.layer(name).is_file()]
 
+    def differing_outputs(self, other: "ObjectFolder") -> list[Path]:
+        """Files of ``maps/`` and ``data/`` (relative paths) whose bytes differ in ``other`` or
+        that it lacks: same input, same output (``svbrdf batch`` against ``svbrdf run``)."""
+        mine = sorted(p for part in ("maps", "data") for p in (self.path / part).rglob("*") if p.is_file())
+        return [p.relative_to(self.path) for p in mine
+                if not (other.path / p.relative_to(self.path)).is_file()
+                or (other.path / p.relative_to(self.path)).read_bytes() != p.read_bytes()]
+
+    def committed_layers(self) -> dict[str, int]:
+        """``{stage: its layer's mtime_ns}`` of every committed stage (whether a rerun rewrote one)."""
+        return {name: self.layer(name).stat().st_mtime_ns for name in self.done_stages()}
+
     def open_stage(self, rig: bool = True) -> Usd.Stage:
         """The composed object stage (interface with its payload loaded).
 

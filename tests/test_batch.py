@@ -19,6 +19,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.imageio import write_image
+from pipeline.runner import ObjectFolder
 from pipeline.synth import SynthConfig
 
 pytest.importorskip("distributed")
@@ -87,11 +88,7 @@ def test_batch_runs_objects_isolates_failures_and_resumes(tmp_path, synthetic, c
 
     # The same objects alone through `svbrdf run`: the same bytes.
     assert main(["-q", "run", str(good[0]), "-o", str(tmp_path / "alone")]) == 0
-    for part in ("maps", "data"):
-        for path in sorted((tmp_path / "alone" / "object_0" / part).rglob("*")):
-            if path.is_file():
-                twin = out / "object_0" / path.relative_to(tmp_path / "alone" / "object_0")
-                assert twin.read_bytes() == path.read_bytes(), path
+    assert not ObjectFolder(tmp_path / "alone" / "object_0").differing_outputs(ObjectFolder(out / "object_0"))
 
     # Again: every stage of the good objects is up to date.
     assert main(["-q", "batch", str(captures), "-o", str(out), "--workers", "2"]) == 1
@@ -103,10 +100,8 @@ def test_batch_runs_objects_isolates_failures_and_resumes(tmp_path, synthetic, c
 
 def _committed(out: Path, names: list[str]) -> dict:
     """{(object, stage): mtime_ns} of the committed stage layers of objects ``names``."""
-    from pipeline.runner import ObjectFolder
-
     folders = [ObjectFolder(out / name) for name in names if (out / name).is_dir()]
-    return {(f.name, s): f.layer(s).stat().st_mtime_ns for f in folders for s in f.done_stages()}
+    return {(f.name, stage): mtime for f in folders for stage, mtime in f.committed_layers().items()}
 
 
 def _kill_half_way(captures: Path, out: Path, names: list[str]) -> dict:
@@ -209,9 +204,6 @@ def test_an_openjd_bundle_run_by_openjd_makes_what_svbrdf_run_makes(tmp_path, sy
                     "--step", "report", "--run-dependencies"], check=True, capture_output=True)
     assert (tmp_path / "out" / "farmed" / "report.html").is_file()
     assert main(["-q", "run", str(manifest), "-o", str(tmp_path / "alone"), *options]) == 0
-    for part in ("maps", "data"):
-        files = sorted(p for p in (tmp_path / "alone" / "farmed" / part).rglob("*") if p.is_file())
-        assert files
-        for path in files:
-            twin = tmp_path / "out" / "farmed" / path.relative_to(tmp_path / "alone" / "farmed")
-            assert twin.read_bytes() == path.read_bytes(), path
+    alone = ObjectFolder(tmp_path / "alone" / "farmed")
+    assert (alone.path / "maps").is_dir() and (alone.path / "data").is_dir()
+    assert not alone.differing_outputs(ObjectFolder(tmp_path / "out" / "farmed"))

@@ -20,8 +20,9 @@ Steps (``MaterialFit.timings`` keys)
              kernel (plain normal equations accumulated next to the weighted ones)
     peaks    optional (``cap_peaks``): texels' lobe peaks held to what their cluster's samples saw
     energy   optional (``conserve_energy``): directional albedo <= 1 everywhere
-    project_rejected  a surface projection computed and then rejected by its safeguard (the
-             texture projection that replaced it is ``project``)
+    project_rejected  a surface projection rejected by its safeguard (the texture projection
+             that replaced it is ``project``): its validation only, when the held-out shots
+             reject it (no solve of all lumitexels), else the whole projection
     other    what no step owns (arrays, the unmeasured texels' neighbours, packing the result)
     total    wall time of the whole call: the steps and ``other`` add up to it
 
@@ -49,6 +50,11 @@ from . import lafortune as lf
 from . import plausibility as pl
 from . import projection as pj
 from . import surface_projection as sp
+
+#: The surface projection is rejected (the texture projection taken) when its held-out RMS, or
+#: without validation its training RMS, exceeds this many times the cluster BRDFs' RMS
+#: (:func:`_project_on_surface`).
+SURFACE_REJECT_FACTOR = 5.0
 
 
 class FitError(StageError):
@@ -253,6 +259,9 @@ class MaterialFit:
     pooling_ridge: list = field(default_factory=list)
     """Surface projection: the pooling ridge each cluster's group took (leave-shots-out choice
     among ``MaterialFitConfig.surface_coarse_ridge``)."""
+    surface_validated_on: int = 0
+    """Surface projection: lumitexels its validation and safeguard saw (all of them, or a random
+    ``surface_projection.THINNED_LUMITEXELS`` of a larger object); 0 when it was not validated."""
 
     def to_dict(self) -> dict:
         """JSON-friendly summary (figures, timings, cluster BRDFs; no per-lumitexel arrays)."""
@@ -446,14 +455,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     if surface:
         basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa = _project_on_surface(
             params, cluster, offsets, u, v, r, position, sample_shot, n_samples, cfg, report, timings, pooling)
-        # a safeguard against a broken basis, not a tuning: group bases that cannot represent
-        # the clusters (the pooled fit many times worse than the cluster BRDFs; a near-zero cz
-        # once gave 0.57 against 0.01) fall back to the seed's projection. Judged on held-out
-        # shots when validated. The margin is wide because pooling legitimately costs training
-        # error where it wins on held-out light: blob P-RMS 1.6-2.4x C-RMS at relighting 0.083,
-        # against 0.174 for the cluster BRDFs alone.
-        judged = pooling.get("heldout_rms", rms_proj)
-        surface = not judged > 5.0 * rms_clusters
+        surface = basis is not None
         if not surface:
             timings["project_rejected"] = timings.pop("project")
     if not surface:
@@ -495,6 +497,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         projection="surface" if surface else "texture",
         material_group=pooling.get("group", []) if surface else [],
         pooling_ridge=pooling.get("ridge", []) if surface else [], held_out_clusters=held_out_clusters,
+        surface_validated_on=int(pooling.get("validated_on", 0)),
         clusters_from_kept_shots=from_kept_shots,
         energy_scaled_texels=float(energy.get("scaled_texels", 0.0)), peak_capped_texels=float(peak_capped),
         labels_kept=label_figures.get("labels_kept"), labels_heldout_gain=label_figures.get("labels_heldout_gain"),
@@ -661,20 +664,58 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot
     diagonal = float(np.linalg.norm(position.max(axis=0) - position.min(axis=0))) if len(position) else 1.0
     group = sp.material_groups(params)
     basis, nbasis, prior = sp.group_bases(params, group, cfg.lobe_width_delta, cfg.lobe_widths)
-    weights, sse, chosen, heldout_sse = sp.project_surface(
-        basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
-        cfg.surface_sigma * max(diagonal, 1e-12), cfg.intensity_weight, cfg.surface_coarse_ridge,
-        cfg.surface_ridge, cfg.fixed_peak, levels=cfg.surface_levels, sample_shot=sample_shot,
-        folds=cfg.validation_folds)
-    pooling["group"] = [int(g) for g in group]
-    pooling["ridge"] = [float(chosen[g]) for g in group]
-    rms_proj = ft.rms_of(sse.sum(), n_samples)
-    if heldout_sse is not None:  # every sample predicted once, from the folds without it
-        pooling["heldout_rms"] = ft.rms_of(heldout_sse, n_samples)
     ones = np.ones((len(cluster), 1), np.float32)
     rms_clusters, _ = _rms(params[:, None], ones, cluster, offsets, u, v, r, n_samples)
+    # A safeguard against a broken basis, not a tuning: group bases that cannot represent the
+    # clusters (held-out error many times the cluster BRDFs' training error; a near-zero cz once
+    # gave 0.57 against 0.01) fall back to the seed's projection. Judged on the held-out shots
+    # of the validation before anything is solved (a rejected projection costs no solve), else
+    # on the training error. The margin is wide because pooling legitimately costs training
+    # error where it wins on held-out light: blob P-RMS 1.6-2.4x C-RMS at relighting 0.083,
+    # against 0.174 for the cluster BRDFs alone.
+    sigma = cfg.surface_sigma * max(diagonal, 1e-12)
+    shared = (basis, nbasis, prior, group)
+    options = dict(intensity_weight=cfg.intensity_weight, ridge=cfg.surface_coarse_ridge, fine_ridge=cfg.surface_ridge,
+                   fixed_peak=cfg.fixed_peak, levels=cfg.surface_levels, folds=cfg.validation_folds)
+    thinned = sp.thinned_lumitexels(len(cluster)) if sample_shot is not None else None
+    group_ridge = None
+    if thinned is not None:  # a large object: validation and safeguard on a thinned copy
+        sub_offsets, sub_u, sub_v, sub_r = sp.gather_samples(offsets, u, v, r, thinned)
+        sub_shot = np.asarray(sample_shot)[ft.sample_rows(ft._offsets(offsets), thinned)]
+        sub_n = ft.uncensored_count(sub_offsets, sub_r)
+        sub_rms, _ = _rms(params[:, None], ones[thinned], cluster[thinned], sub_offsets, sub_u, sub_v, sub_r, sub_n)
+        limit = SURFACE_REJECT_FACTOR * sub_rms
+        _, _, group_ridge, heldout_sse = sp.project_surface(
+            *shared, cluster[thinned], sub_offsets, sub_u, sub_v, sub_r, position[thinned], sigma,
+            sample_shot=sub_shot, heldout_limit=-np.inf, **options)
+        if heldout_sse is not None:
+            pooling["heldout_rms"] = ft.rms_of(heldout_sse, sub_n)
+            rejected = pooling["heldout_rms"] > limit
+        else:
+            rejected, group_ridge = False, None
+        weights = sse = None
+        if not rejected:
+            weights, sse, chosen, _ = sp.project_surface(*shared, cluster, offsets, u, v, r, position, sigma,
+                                                         group_ridge=group_ridge, **options)
+        pooling["validated_on"] = len(thinned)
+    else:
+        limit = SURFACE_REJECT_FACTOR * rms_clusters
+        weights, sse, chosen, heldout_sse = sp.project_surface(
+            *shared, cluster, offsets, u, v, r, position, sigma, sample_shot=sample_shot,
+            heldout_limit=3 * n_samples * limit ** 2, **options)
+        if heldout_sse is not None:  # every sample predicted once, from the folds without it
+            pooling["heldout_rms"] = ft.rms_of(heldout_sse, n_samples)
+            pooling["validated_on"] = len(cluster)
+    chosen = group_ridge if group_ridge is not None else chosen
+    pooling["group"] = [int(g) for g in group]
+    pooling["ridge"] = [float(chosen[g]) for g in group]
     timings["project"] = time.perf_counter() - t
     timings["pfa"] = 0.0
+    if weights is None:
+        return (None,) * 6
+    rms_proj = ft.rms_of(sse.sum(), n_samples)
+    if "heldout_rms" not in pooling and rms_proj > SURFACE_REJECT_FACTOR * rms_clusters:
+        return (None,) * 6
     return basis, nbasis, weights, rms_clusters, rms_proj, rms_proj
 
 

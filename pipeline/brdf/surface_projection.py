@@ -374,7 +374,8 @@ def _split_samples(offsets, keep):
 def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position, sigma: float,
                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, ridge=pj.DEFAULT_RIDGE,
                     fine_ridge: float = 1.0, fixed_peak: bool = True, voxels_per_sigma: float = 2.5,
-                    levels: tuple = (1.0,), sample_shot=None, folds: int = 3):
+                    levels: tuple = (1.0,), sample_shot=None, folds: int = 3, heldout_limit: float | None = None,
+                    group_ridge=None):
     """Eq. 7 with the lobe weights pooled over the surface (see the module docstring).
 
     Parameters
@@ -396,11 +397,17 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         lumitexels' own solves to the last.
     sample_shot : (S,) int, the shot of each sample (for the validation); folds : shots are
         split into this many folds (shot id modulo ``folds``).
+    heldout_limit : the caller's rejection threshold on the validation's held-out SSE: above it
+        the projection is not solved (issue 19: no work the stage will not use) and the weights
+        and SSE come back None. None: always solved.
+    group_ridge : (G,) float, the ridge of each group chosen beforehand (e.g. by a validation on
+        :func:`thinned_lumitexels`): used as is, no validation here.
 
     Returns
     -------
-    weights : (L, B) float32
-    sse : (L,) float64, plain (RGB) SSE per lumitexel with its weights (uncensored samples).
+    weights : (L, B) float32 (None when rejected by ``heldout_limit``)
+    sse : (L,) float64, plain (RGB) SSE per lumitexel with its weights (uncensored samples; None
+        when rejected).
     chosen : (G,) float64, the ridge used for each group.
     heldout_sse : float or None, the validation's SSE with the chosen ridges, every sample
         predicted from the folds that do not hold it, scaled from the scored lumitexels'
@@ -431,7 +438,9 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     # nearest the projection's usual ridge
     pick = np.full(n_groups, np.argmin(np.abs(np.log(candidates / pj.DEFAULT_RIDGE))))
     heldout_sse = None
-    if len(candidates) > 1 and sample_shot is not None:
+    if group_ridge is not None:
+        candidates, pick = np.unique(np.asarray(group_ridge, dtype=np.float64), return_inverse=True)
+    elif len(candidates) > 1 and sample_shot is not None:
         sample_shot = np.asarray(sample_shot)
         if len(sample_shot) != offsets[-1] or folds < 2:
             raise ValueError(f"validation needs one shot per sample ({len(sample_shot)} for {offsets[-1]}) "
@@ -444,6 +453,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         if informative.any():  # else every sample sat in one fold: nothing was predicted
             heldout_sse = float(score[np.arange(n_groups), pick].sum())
     chosen = candidates[pick]
+    if heldout_limit is not None and heldout_sse is not None and heldout_sse > heldout_limit:
+        return None, None, chosen, heldout_sse
     weights = np.zeros(atb.shape)
     pooled = pyramid.pool(pj.stack_normal_equations(ata, atb))
     for value in np.unique(chosen):
@@ -451,6 +462,25 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         weights[mine] = weights_for(pooled, ata, atb, value)[mine]
     sse = pj.lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights)[:, 0]
     return weights.astype(np.float32), sse, chosen, heldout_sse
+
+
+#: Lumitexels the surface projection's validation and its safeguard look at, at most: a larger
+#: object is thinned at random to this many (:func:`thinned_lumitexels`). Thinning keeps the
+#: pooling's extent (voxels and Gaussians are in scene units) and every ridge is relative to the
+#: pooled matrix, so the thinned object behaves like the same object at a lower resolution; the
+#: validation's cost then stops growing with the object (issue 19: 45 % of the fit stage at
+#: 2048², for a projection the safeguard then rejected).
+THINNED_LUMITEXELS = 1 << 19
+
+
+def thinned_lumitexels(n_lumitexels: int, limit: int | None = None, seed: int = 0) -> np.ndarray | None:
+    """Sorted random lumitexel indices ``(limit,)`` int64 (deterministic for a ``seed``), or None
+    when there are at most ``limit`` (default :data:`THINNED_LUMITEXELS`)."""
+    limit = THINNED_LUMITEXELS if limit is None else int(limit)
+    if n_lumitexels <= limit:
+        return None
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(n_lumitexels, limit, replace=False)).astype(np.int64)
 
 
 #: Lumitexels per material group that score the validation's candidate ridges: a random
@@ -474,7 +504,7 @@ def validation_rows(group_l, n_groups: int, limit: int = VALIDATION_LUMITEXELS, 
     return np.sort(np.concatenate(rows)).astype(np.int64) if rows else np.zeros(0, np.int64)
 
 
-def _gather_samples(offsets, u, v, r, rows):
+def gather_samples(offsets, u, v, r, rows):
     """The samples of lumitexels ``rows`` as arrays of their own: (offsets, u, v, r)."""
     counts = offsets[rows + 1] - offsets[rows]
     take = ft.sample_rows(offsets, rows)
@@ -514,7 +544,7 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
         np.subtract(ata, ata_t, out=ata_t)  # training = all - held out
         np.subtract(atb, atb_t, out=atb_t)
         pooled_t = pyramid.pool(pj.stack_normal_equations(ata_t, atb_t))
-        scored = _gather_samples(held_offsets, held_u, held_v, held_r, rows)
+        scored = gather_samples(held_offsets, held_u, held_v, held_r, rows)
         for g in range(n_groups):  # a handful of groups
             held_total[g] += ft.uncensored_count(held_offsets, held_r, np.flatnonzero(group_l == g))
             held_scored[g] += ft.uncensored_count(held_offsets, held_r, rows[group_l[rows] == g])

@@ -232,3 +232,25 @@ def test_automatic_material_count_keeps_the_rerun_unless_the_held_out_state_fits
     res = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, cfg, position=position, sample_shot=shot)
     assert len(runs) == 2 and res.held_out_clusters == len(runs[0].params) >= 2
     assert res.clusters_from_kept_shots is kept_state
+
+
+def test_surface_validation_of_a_large_object_runs_on_a_thinned_copy(monkeypatch):
+    """Above ``THINNED_LUMITEXELS`` the surface projection's validation and safeguard see a
+    random thinned copy (its cost stops growing with the object), then the whole object is
+    projected once with the ridges it chose; the fit must stay as good as the full validation's."""
+    from pipeline.brdf import surface_projection as sp
+
+    d = sy.make_lumitexels(3, width=60, height=60, samples=6, noise=0.01, variation=0.1, seed=4)
+    position = np.concatenate([d.texel * 0.01, np.zeros((len(d.texel), 1))], axis=1)
+    shot = np.random.default_rng(4).integers(0, 8, size=len(d.u))
+    cfg = mt.MaterialFitConfig(materials=3, subset_size=2000, refit_size=3000, projection="surface",
+                               coherent_labels=False)
+    full = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, cfg, position=position, sample_shot=shot)
+    n_lum = len(d.offsets) - 1
+    monkeypatch.setattr(sp, "THINNED_LUMITEXELS", n_lum // 3)
+    thinned = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, cfg, position=position, sample_shot=shot)
+    assert full.surface_validated_on == n_lum and thinned.surface_validated_on == n_lum // 3
+    assert full.projection == thinned.projection == "surface"
+    assert set(thinned.pooling_ridge) <= set(cfg.surface_coarse_ridge)
+    assert thinned.rms_projected <= 1.1 * full.rms_projected
+    np.testing.assert_array_equal(thinned.cluster, full.cluster)  # only the projection saw the thinning

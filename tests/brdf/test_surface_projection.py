@@ -135,6 +135,14 @@ def test_leave_shots_out_validation_picks_the_ridge_that_predicts_held_out_shots
     stiff, _, _, _ = sp.project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, position,
                                      sigma=0.01, ridge=10.0)
     assert not np.allclose(stiff, alone, atol=1e-3)  # the two candidates really differ
+    # a caller's rejection threshold: below the held-out SSE nothing is solved, above it the same
+    args = (basis, nbasis, prior, group, cluster, offsets, u, v, r, position)
+    rejected, no_sse, same_choice, same_heldout = sp.project_surface(
+        *args, sigma=0.01, ridge=candidates, sample_shot=shot, folds=3, heldout_limit=0.99 * heldout)
+    assert rejected is None and no_sse is None and same_choice.tolist() == [1e-4] and same_heldout == heldout
+    kept, *_ = sp.project_surface(*args, sigma=0.01, ridge=candidates, sample_shot=shot, folds=3,
+                                  heldout_limit=1.01 * heldout)
+    np.testing.assert_array_equal(kept, weights)
 
 
 def test_validation_needs_a_shot_per_sample_and_two_folds():

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import pipeline
@@ -71,7 +70,6 @@ def _viewer_against_renderer(result, heldout, out, capsys, label, shots=(0, 1, 2
     held-out shots' cameras and lights against this renderer, same exposure, both clipped at 1;
     the fallback view against the renderer's UsdPreviewSurface GGX on the first shot. Returns the
     reason when no browser is available (the caller skips with it after its other checks)."""
-    from pipeline.evaluate import relight_error
     from pipeline.manifest import load_manifest
     from pipeline.render.asset import load_asset, load_preview
     from pipeline.render.renderer import Geometry, render
@@ -82,22 +80,18 @@ def _viewer_against_renderer(result, heldout, out, capsys, label, shots=(0, 1, 2
     if reason:
         return f"no browser for the viewer check: {reason}"
     asset_path = result["asset"]
+    heldout_shots = load_manifest(heldout, check_images=False).shots
     folder = write_bundle(asset_path, out / "viewer", shots_from_manifest(heldout)).parent
-    scene = json.loads((folder / "scene.json").read_text())
-    first_heldout = len(scene["shots"]) - len(load_manifest(heldout, check_images=False).shots)
+    first_heldout = len(json.loads((folder / "scene.json").read_text())["shots"]) - len(heldout_shots)
     asset, preview = load_asset(asset_path), load_preview(asset_path)
     geometry = Geometry.from_asset(asset)
     errors = {}
     with open_viewer(folder) as page:
         for k, mode in [(k, "svbrdf") for k in shots] + [(shots[0], "preview")]:
-            shot = load_manifest(heldout, check_images=False).shots[k]
+            shot = heldout_shots[k]
             reference = render(asset if mode == "svbrdf" else preview, shot.camera, shot.light, supersampling=1,
                                geometry=geometry)
-            exposed = reference.image * shot.exposure
-            stops = float(np.log2(0.8 / np.percentile(exposed[reference.coverage].max(axis=1), 99)))
-            page.goto(f"shot={first_heldout + k}&exposure={stops}&mode={mode}")
-            expected = np.clip(exposed * 2.0 ** stops, 0.0, 1.0)
-            errors[f"{mode} {k}"] = relight_error(page.canvas_linear(), expected, reference.coverage)
+            errors[f"{mode} {k}"] = page.error_against(reference, first_heldout + k, shot.exposure, mode)
     with capsys.disabled():
         print(f"{label}: browser viewer against this renderer: "
               + ", ".join(f"{name} {error:.4f}" for name, error in errors.items()))

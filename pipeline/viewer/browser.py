@@ -103,6 +103,29 @@ class ViewerPage:
             return read_linear(path, DISPLAY_SPACE, working_space=WORKING_SPACE)[0]
 
 
+    def error_against(self, rendering, shot_index: int, exposure: float = 1.0, mode: str = "svbrdf",
+                      query: str = "") -> float:
+        """The page opened at bundle shot ``shot_index`` against a render of the same camera and
+        light (``rendering``: :class:`pipeline.render.renderer.Rendering`): both exposed by
+        ``exposure`` times :func:`display_stops`, clipped at 1, compared by the evaluate
+        relighting error over the render's coverage."""
+        from ..evaluate import relight_error
+
+        exposed = rendering.image * exposure
+        stops = display_stops(exposed, rendering.coverage)
+        self.goto(f"shot={shot_index}&exposure={stops}&mode={mode}" + (f"&{query}" if query else ""))
+        canvas = self.canvas_linear()
+        if canvas.shape != exposed.shape:
+            raise ValueError(f"canvas {canvas.shape[:2]} is not the render's {exposed.shape[:2]}")
+        return relight_error(canvas, np.clip(exposed * 2.0 ** stops, 0.0, 1.0), rendering.coverage)
+
+
+def display_stops(image: np.ndarray, coverage: np.ndarray, target: float = 0.8) -> float:
+    """Exposure stops that put the 99th percentile of the covered pixels of ``image (h, w, 3)``
+    at ``target`` of the display's range (little clipping)."""
+    return float(np.log2(target / np.percentile(image[coverage].max(axis=1), 99)))
+
+
 @contextmanager
 def open_viewer(bundle: str | Path, viewport: tuple[int, int] = (1400, 1000)):
     """Serve a bundle on a free local port and open it in headless Chromium.

@@ -18,7 +18,7 @@ from pipeline.manifest import Camera, Light
 from pipeline.render.asset import load_asset
 from pipeline.render.renderer import Geometry, render
 from pipeline.synth import look_at
-from pipeline.viewer.browser import open_viewer, unavailable_reason
+from pipeline.viewer.browser import display_stops, open_viewer, unavailable_reason
 from pipeline.viewer.bundle import ViewShot, packed_weights, write_bundle
 
 #: Issue 16's bound on the page against the renderer (measured: ~0.004 on the blob).
@@ -35,23 +35,6 @@ def viewer():
             pytest.skip(f"no browser for the viewer tests: {reason}")
         return open_viewer(bundle)
     return open_or_skip
-
-
-def exposure_stops(image: np.ndarray, coverage: np.ndarray, target: float = 0.8) -> float:
-    """Stops that put the 99th percentile of the covered pixels at ``target`` (little clipping)."""
-    return float(np.log2(target / np.percentile(image[coverage].max(axis=1), 99)))
-
-
-def page_against_renderer(page, asset_path, shot_index: int, shot: ViewShot, mode: str = "svbrdf",
-                          asset=None) -> float:
-    """Relighting error of the page's canvas against the renderer (both exposed and clipped at 1)."""
-    reference = render(asset if asset is not None else asset_path, shot.camera, shot.light, supersampling=1)
-    stops = exposure_stops(reference.image, reference.coverage)
-    page.goto(f"shot={shot_index}&exposure={stops}&mode={mode}")
-    canvas = page.canvas_linear()
-    expected = np.clip(reference.image * shot.exposure * 2.0 ** stops, 0.0, 1.0)
-    assert canvas.shape == expected.shape
-    return relight_error(canvas, expected, reference.coverage)
 
 
 def sphere_camera(azimuth: float = 30.0, size: int = 160) -> Camera:
@@ -109,7 +92,8 @@ def test_page_relights_as_the_renderer_does(tmp_path, viewer, capsys):
              ViewShot("directional", camera, Light("directional", np.ones(3), direction=towards))]
     folder = write_bundle(path, tmp_path / "view", shots).parent
     with viewer(folder) as page:
-        errors = [page_against_renderer(page, path, i, shot) for i, shot in enumerate(shots)]
+        errors = [page.error_against(render(path, shot.camera, shot.light, supersampling=1), i)
+                  for i, shot in enumerate(shots)]
         page.goto("shot=0&mode=clusters")
         colours = np.unique(np.round(page.canvas_linear().reshape(-1, 3) / 0.05), axis=0)
     with capsys.disabled():
@@ -210,7 +194,7 @@ def test_shadows_fall_where_the_renderer_casts_them(tmp_path, viewer, capsys, ki
     shot = ViewShot(kind, camera, light)
     folder = write_bundle(path, tmp_path / "view", [shot]).parent
     reference = render(path, camera, light, supersampling=1)
-    stops = exposure_stops(reference.image, reference.coverage)
+    stops = display_stops(reference.image, reference.coverage)
     expected = np.clip(reference.image * 2.0 ** stops, 0.0, 1.0)
     with viewer(folder) as page:
         page.goto(f"shot=0&exposure={stops}")

@@ -9,19 +9,34 @@ the frame cannot drift) so that the mesh's silhouette falls on the photograph's:
    largest connected piece), which is the silhouette where the light reaches the rim.
    Its signed distance field (pixels, negative inside; the boundary half way between the last
    object pixel centre and the first background one) is interpolated bilinearly.
-2. **Model contour.** The mesh's contour generator under the current pose: points along every
-   edge between a face turned to the camera and one turned away, kept when the camera sees them
-   (an Embree ray) and when they project onto the outline of the mesh's own depth buffer (not a
-   fold inside it). Against a lit-region target only the contour points the light reaches count
-   (a rim in attached shadow is dark in the photograph, so the lit region has no edge there).
-3. **Fit.** ``scipy.optimize.least_squares`` (soft-L1 loss, 1 px scale) moves the camera
-   (a rotation about its centre and a translation, in the camera frame) to bring the projected
-   contour points onto the target's zero level; the contour is extracted again at the new pose
-   and the fit repeated until the pose stops moving (an ICP on outlines).
+2. **Model outline.** The mesh's contour generator under the current pose: points along every
+   edge between a face turned to the camera and one turned away, kept when a ray from the camera
+   passing :data:`OUTWARD_PX` outside the point (in the image) misses the mesh: the point is then
+   on the outline of the mesh's image, not a fold inside it nor a hidden part of the zigzag a
+   tessellated rim draws (those lie up to ~1.7 px inside the outline at 512², and a
+   depth-buffer test at 1.5 px kept a third of them). Against a lit-region target only the
+   outline points the light reaches count (a rim in attached shadow is dark in the
+   photograph, so the lit region has no edge there).
+3. **Fit to the distance field.** ``scipy.optimize.least_squares`` (soft-L1 loss, 1 px scale)
+   moves the camera (a rotation about its centre and a translation, in the camera frame) to
+   bring the projected outline points onto the target's zero level; the outline is extracted
+   again at the new pose and the fit repeated until the pose stops moving (an ICP on outlines).
+   This converges from several pixels off, but a binary target's distance field is a
+   staircase: its error (~0.14 px RMS, correlated along the outline) leaves the pose off by
+   up to 0.2 deg / 2 mm on a near-spherical object, whose orbit the outline barely constrains.
+4. **Fit to the target's pixels.** What a binary target really says is, for each pixel centre
+   beside its outline, that it lies inside or outside the object. The last fit therefore
+   classifies those pixels: each boundary pixel centre's signed distance to the projected
+   outline (through its nearest outline point and that point's edge) should have the sign its
+   label gives; the loss is the probit ``-log Phi(label * distance / sigma)`` (soft-L1 beyond a
+   pixel of violation), annealed from ``20 sigma`` to ``sigma`` =
+   :attr:`SilhouetteOptions.label_px`. The pose then sits inside the set of poses every pixel
+   agrees with, not where the staircase's bias puts it. Measured on the untextured blob at 512²
+   (24 shots, 1 deg / 4 mm): worst shot 0.218 deg / 2.13 mm -> 0.022 deg / 0.21 mm.
 
 Why by hand: no library here fits a mesh's silhouette to an image mask (pycolmap works on
-features, pymeshlab and trimesh do not do image alignment); the parts (Embree, the z-buffer,
-scipy's distance transform and least squares) are the libraries'.
+features, pymeshlab and trimesh do not do image alignment); the parts (Embree, scipy's distance transform, KD-tree and least squares) are the
+libraries'.
 """
 from __future__ import annotations
 
@@ -37,6 +52,14 @@ log = logging.getLogger("svbrdf")
 #: A rim point counts as lit (against a lit-region target) when the cosine between its normal and
 #: the light exceeds this: nearer the terminator its pixel is too dark to pass ``lit_fraction``.
 LIT_RIM_COS = 0.1
+#: How far outside an outline point (pixels, in the image) the ray that tests it passes.
+OUTWARD_PX = 0.05
+#: The pixel fit's probit widths, in units of ``label_px``: annealed, so that the first rounds
+#: pull a pose a fraction of a pixel off smoothly and the last one treats the labels as exact.
+LABEL_ANNEALING = (20.0, 5.0, 2.0, 1.0)
+#: Boundary pixels further than this (pixels) from the model outline are left out of the pixel
+#: fit (a part of the target the mesh does not explain, or an unlit rim's terminator).
+LABEL_REACH_PX = 3.0
 
 
 @dataclass(frozen=True)
@@ -47,6 +70,7 @@ class SilhouetteOptions:
     contour_spacing_px: float = 1.0
     max_contour_points: int = 20000
     silhouette_iterations: int = 12
+    label_px: float = 0.01
 
 
 @dataclass
@@ -191,6 +215,45 @@ def _pose(base: np.ndarray, x: np.ndarray, distance: float) -> np.ndarray:
     return pose
 
 
+@dataclass
+class Outline:
+    """Points of a mesh's outline seen from one pose, with what the pixel fit needs of them.
+
+    Attributes
+    ----------
+    points : (m, 3) float, on contour edges, on the outline of the mesh's image.
+    edge_start, edge_end : (m, 3) float, the ends of each point's edge (its tangent in the image).
+    outward : (m, 3) float, unit, perpendicular to the view ray, pointing away from the object.
+    offset : (m,) float, world length of :data:`OUTWARD_PX` pixels at the point's distance.
+    """
+
+    points: np.ndarray
+    edge_start: np.ndarray
+    edge_end: np.ndarray
+    outward: np.ndarray
+    offset: np.ndarray
+
+    def subset(self, rows: np.ndarray) -> "Outline":
+        return Outline(self.points[rows], self.edge_start[rows], self.edge_end[rows], self.outward[rows],
+                       self.offset[rows])
+
+
+def boundary_pixels(target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of a binary target beside its outline (a 4-neighbour has the other label).
+
+    Returns
+    -------
+    centres : (n, 2) float, pixel centres (COLMAP convention, +0.5).
+    outside : (n,) float, +1 for a background pixel, -1 for an object pixel.
+    """
+    target = np.asarray(target, bool)
+    padded = np.pad(target, 1, mode="edge")
+    differs = ((padded[1:-1, :-2] != target) | (padded[1:-1, 2:] != target)
+               | (padded[:-2, 1:-1] != target) | (padded[2:, 1:-1] != target))
+    rows, cols = np.nonzero(differs)
+    return np.stack([cols + 0.5, rows + 0.5], axis=1), np.where(target[rows, cols], -1.0, 1.0)
+
+
 class ShotSilhouette:
     """One shot's alignment problem: its target outline, the mesh, and how to read contours."""
 
@@ -199,17 +262,14 @@ class ShotSilhouette:
         self.camera, self.edges, self.caster, self.light = camera, edges, caster, light
         self.lit_only, self.options = lit_only, options
         self.field = outline_field(target)
+        self.boundary, self.outside = boundary_pixels(target)
 
-    def contour_points(self, world_to_camera: np.ndarray) -> np.ndarray:
-        """Visible points ``(m, 3)`` of the mesh's outline seen from ``world_to_camera``."""
-        from dataclasses import replace as replace_camera
-
-        from ..geometry.sampling import depth_buffer
-
-        camera = replace_camera(self.camera, world_to_camera=world_to_camera)
+    def outline(self, world_to_camera: np.ndarray) -> Outline:
+        """The mesh's outline seen from ``world_to_camera`` (module docstring, step 2)."""
+        edges, camera = self.edges, self.camera
         eye = conventions.camera_centre(world_to_camera)
-        contour = self.edges.contour(eye)
-        ends = self.edges.vertices[self.edges.edges[contour]]  # (m, 2, 3)
+        contour = edges.contour(eye)
+        ends = edges.vertices[edges.edges[contour]]  # (m, 2, 3)
         pixels, _ = conventions.project(ends.reshape(-1, 3), camera.K, world_to_camera, camera.distortion)
         length = np.linalg.norm(pixels[0::2] - pixels[1::2], axis=1)
         steps = np.clip(np.ceil(length / self.options.contour_spacing_px), 1, 64).astype(np.int64)
@@ -219,27 +279,69 @@ class ShotSilhouette:
         if len(points) > self.options.max_contour_points:
             chosen = np.linspace(0, len(points) - 1, self.options.max_contour_points).astype(np.int64)
             points, edge_of = points[chosen], edge_of[chosen]
-        # Seen from the camera: the first hit along the ray is (within a hair) the point itself.
-        delta = points - eye[None, :]
-        distance = np.linalg.norm(delta, axis=1)
-        hits = self.caster.intersect(np.repeat(eye[None, :], len(points), axis=0), delta / distance[:, None])
-        keep = hits.distance > distance * (1 - 1e-3)
-        # On the outline of the mesh's own image, not a fold inside it.
-        covered = np.isfinite(depth_buffer(self.edges.vertices, self.edges.faces, camera))
-        pixels, _ = conventions.project(points, camera.K, world_to_camera, camera.distortion)
-        keep &= np.abs(sample_bilinear(signed_distance(covered), pixels)) < 1.5
-        points, edge_of = points[keep], contour[edge_of[keep]]
-        if self.lit_only and len(points):
-            # The rim's normal is the mean of its two faces' (both nearly perpendicular to the view).
-            normals = self.edges.face_normals[self.edges.face_a[edge_of]] + self.edges.face_normals[self.edges.face_b[edge_of]]
-            normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        # The rim's normal is the mean of its two faces' (one turned to the camera, one away);
+        # without its component along the view ray it points out of the object's image.
+        edge = contour[edge_of]
+        rim = edges.face_normals[edges.face_a[edge]] + edges.face_normals[edges.face_b[edge]]
+        view = points - eye[None, :]
+        distance = np.linalg.norm(view, axis=1)
+        view /= np.maximum(distance, 1e-12)[:, None]
+        outward = rim - np.einsum("ij,ij->i", rim, view)[:, None] * view
+        length = np.linalg.norm(outward, axis=1)
+        outward /= np.maximum(length, 1e-12)[:, None]
+        offset = OUTWARD_PX * distance / camera.fx
+        probe = points + offset[:, None] * outward - eye[None, :]
+        probe /= np.linalg.norm(probe, axis=1, keepdims=True)
+        keep = (length > 1e-9) & ~self.caster.intersect(np.repeat(eye[None, :], len(points), axis=0), probe).hit
+        outline = Outline(points, ends[edge_of, 0], ends[edge_of, 1], outward, offset).subset(keep)
+        edge = edge[keep]
+        if self.lit_only and len(outline.points):
+            normals = rim[keep] / np.maximum(np.linalg.norm(rim[keep], axis=1, keepdims=True), 1e-12)
             to_light, _, light_distance = conventions.incident_light(
-                points, self.light.position if self.light.kind == "point" else None,
+                outline.points, self.light.position if self.light.kind == "point" else None,
                 self.light.direction if self.light.kind != "point" else None)
             lit = np.einsum("ij,ij->i", normals, to_light) > LIT_RIM_COS
-            lit[lit] = self.caster.lit_by(points[lit], to_light[lit], light_distance[lit], normals[lit])
-            points = points[lit]
-        return points
+            lit[lit] = self.caster.lit_by(outline.points[lit], to_light[lit], light_distance[lit], normals[lit])
+            outline = outline.subset(lit)
+        return outline
+
+    def contour_points(self, world_to_camera: np.ndarray) -> np.ndarray:
+        """Points ``(m, 3)`` of the mesh's outline seen from ``world_to_camera``."""
+        return self.outline(world_to_camera).points
+
+    def pixel_distances(self, outline: Outline, world_to_camera: np.ndarray, centres: np.ndarray) -> np.ndarray:
+        """Signed distances (pixels, positive outside) of ``centres (n, 2)`` to the projected
+        outline, each through its own outline point (``outline`` has one row per centre) and the
+        tangent of that point's edge."""
+        camera = self.camera
+
+        def image(points):
+            return conventions.project(points, camera.K, world_to_camera, camera.distortion)[0]
+
+        at = image(outline.points)
+        tangent = image(outline.edge_end) - image(outline.edge_start)
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+        normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
+        away = image(outline.points + outline.offset[:, None] * outline.outward) - at
+        normal *= np.where(np.einsum("ij,ij->i", normal, away) < 0, -1.0, 1.0)[:, None]
+        return np.einsum("ij,ij->i", centres - at, normal)
+
+    def pixel_pairs(self, world_to_camera: np.ndarray) -> tuple[Outline, np.ndarray, np.ndarray]:
+        """The boundary pixels the outline at this pose explains, each with its nearest outline
+        point: within :data:`LABEL_REACH_PX`, and beside the point along its tangent (not past
+        the end of an outline piece). Returns (outline rows, centres (n, 2), outside (n,))."""
+        from scipy.spatial import cKDTree
+
+        outline = self.outline(world_to_camera)
+        if len(outline.points) < 2 or not len(self.boundary):
+            return outline.subset(np.zeros(0, np.int64)), self.boundary[:0], self.outside[:0]
+        at = conventions.project(outline.points, self.camera.K, world_to_camera, self.camera.distortion)[0]
+        distance, nearest = cKDTree(at).query(self.boundary)
+        pairs = outline.subset(nearest)
+        across = np.abs(self.pixel_distances(pairs, world_to_camera, self.boundary))
+        along = np.sqrt(np.maximum(distance ** 2 - across ** 2, 0.0))
+        use = (distance < LABEL_REACH_PX) & (along <= self.options.contour_spacing_px)
+        return pairs.subset(use), self.boundary[use], self.outside[use]
 
     def residuals(self, points: np.ndarray, world_to_camera: np.ndarray) -> np.ndarray:
         """Signed distance (pixels) of ``points (m, 3)`` projected with the pose to the target outline."""
@@ -274,10 +376,38 @@ def refine_shot(problem: ShotSilhouette, world_to_camera: np.ndarray, iterations
         points = problem.contour_points(_pose(base, x, distance))
         if step < 1e-6:  # ~0.06 mdeg and a micrometre per metre of distance
             break
+    if len(points) >= 20:
+        x = _fit_pixels(problem, base, x, distance, iterations)
+        points = problem.contour_points(_pose(base, x, distance))
     pose = _pose(base, x, distance)
     residuals = problem.residuals(points, pose)
     rms_after = float(np.sqrt(np.mean(residuals ** 2))) if len(points) else np.inf
     return pose, rms_before, rms_after, len(points), _uncertainty(problem, points, base, x, distance, rms_after)
+
+
+def _fit_pixels(problem: ShotSilhouette, base: np.ndarray, x: np.ndarray, distance: float, iterations: int) -> np.ndarray:
+    """Step 4 of the module docstring: the pose ``x (6,)`` (as in :func:`_pose`) whose outline
+    puts every boundary pixel of the target on the side its label says, starting from ``x``."""
+    from scipy.optimize import least_squares
+    from scipy.special import log_ndtr
+
+    for sigma in problem.options.label_px * np.asarray(LABEL_ANNEALING):
+        for _ in range(iterations):
+            outline, centres, outside = problem.pixel_pairs(_pose(base, x, distance))
+            if len(centres) < 20:
+                return x
+
+            def residuals(p):
+                margin = outside * problem.pixel_distances(outline, _pose(base, p, distance), centres) / sigma
+                return np.sqrt(-2.0 * log_ndtr(margin))  # ~ the violation in sigmas where the label disagrees
+
+            # soft-L1 beyond a pixel of violation: a pixel the mesh cannot explain pulls, not drags
+            solution = least_squares(residuals, x, loss="soft_l1", f_scale=1.0 / sigma, x_scale=1e-3, method="trf")
+            step = np.abs(solution.x - x).max()
+            x = solution.x
+            if step < 1e-7:
+                break
+    return x
 
 
 def _uncertainty(problem: ShotSilhouette, points: np.ndarray, base: np.ndarray, x: np.ndarray, distance: float,

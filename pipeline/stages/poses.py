@@ -31,7 +31,7 @@ from ..runner import StageError
 log = logging.getLogger("svbrdf")
 
 NAME = "poses"
-VERSION = 2  # 2: silhouettes
+VERSION = 3  # 2: silhouettes; 3: the silhouettes' last fit classifies the target's boundary pixels
 
 # Defaults live with the algorithm (pipeline/acquisition/poses.py); the Config documents them.
 _OPTIONS, _LIMITS = refine.RefineOptions(), refine.Limits()
@@ -59,6 +59,13 @@ class Config:
 
     silhouette_iterations: PositiveInt = _SILHOUETTES.silhouette_iterations
     """Silhouettes: rounds of (extract the mesh's contour, fit the pose to the outline)."""
+
+    silhouette_label_px: PositiveFloat = _SILHOUETTES.label_px
+    """Silhouettes: how exactly a target's pixels are known to be object or background, as a
+    distance to the true outline (pixels): the width of the last fit's probit loss on the
+    boundary pixels (annealed from 20 times it). A mask drawn from the object's geometry at
+    pixel centres is exact; a noisy matte wants ~0.3, though its pixels that disagree with the
+    outline are fitted by least squares either way."""
 
     max_silhouette_px: PositiveFloat = 0.5
     """Silhouettes: refuse a shot whose refined outline stays further than this from the
@@ -233,7 +240,8 @@ def _apply_silhouettes(ctx, config: Config, shots: list, images: list, masks: li
     from ..progress import progress
 
     options = silhouettes.SilhouetteOptions(lit_fraction=config.lit_fraction,
-                                            silhouette_iterations=config.silhouette_iterations)
+                                            silhouette_iterations=config.silhouette_iterations,
+                                            label_px=config.silhouette_label_px)
     with progress(len(shots), "poses: silhouettes") as bar:
         result = silhouettes.refine_by_silhouettes(images, masks, [s.camera for s in shots], [s.light for s in shots],
                                                    mesh.vertices, mesh.faces, options, progress=lambda: bar.update(1))

@@ -32,6 +32,44 @@ def test_contour_edges_are_tangent_to_the_view():
     np.testing.assert_allclose(midpoints[:, 2], 0.1 ** 2 / 0.5, atol=0.004)
 
 
+def test_outline_points_lie_on_the_outline_of_the_mesh_image():
+    """A tessellated blob's contour edges zigzag: some lie behind the front faces, inside the
+    outline. The kept points are on the outline of the mesh's image (a depth buffer at 8x the
+    resolution), to within the outward probe's 0.05 px and the buffer's own steps; boundary pixels' signed distances to
+    that outline have their labels' signs."""
+    from dataclasses import replace
+
+    from pipeline.geometry.raycast import RayCaster
+    from pipeline.geometry.sampling import depth_buffer
+    from pipeline.manifest import Camera, Light
+
+    from pipeline.synth import make_shape
+
+    vertices, faces = make_shape("blob", 3)
+    camera = Camera(320, 240, 600.0, 600.0, 161.3, 118.7, look_at(np.array([0.05, 0.5, 0.2]), np.zeros(3)))
+    light = Light(kind="point", intensity=np.ones(3), position=np.array([0.0, 1.0, 1.0]))
+    fine = replace(camera, width=320 * 8, height=240 * 8, fx=600.0 * 8, fy=600.0 * 8, cx=161.3 * 8, cy=118.7 * 8)
+    exact = silhouettes.signed_distance(np.isfinite(depth_buffer(vertices, faces, fine))) / 8
+    target = np.isfinite(depth_buffer(vertices, faces, camera))
+    problem = silhouettes.ShotSilhouette(camera, target, silhouettes.MeshEdges(vertices, faces),
+                                         RayCaster(vertices, faces), light, False, silhouettes.SilhouetteOptions())
+    outline = problem.outline(camera.world_to_camera)
+    pixels, _ = conventions.project(outline.points, camera.K, camera.world_to_camera)
+    offset = silhouettes.sample_bilinear(exact, pixels * 8, 1.0 / 8)
+    # (the 8x buffer is itself a staircase of 1/16 px)
+    assert len(offset) > 300 and np.abs(offset).max() < 0.12, (len(offset), np.abs(offset).max())
+    # points along every contour edge, hidden zigzag included, spread much further inside
+    ends = vertices[problem.edges.edges[problem.edges.contour(conventions.camera_centre(camera.world_to_camera))]]
+    along = np.linspace(0.05, 0.95, 10)[None, :, None]
+    every = (ends[:, :1] + along * (ends[:, 1:] - ends[:, :1])).reshape(-1, 3)
+    inside = silhouettes.sample_bilinear(exact, conventions.project(every, camera.K, camera.world_to_camera)[0] * 8, 1.0 / 8)
+    assert inside.min() < -0.3, inside.min()
+    pairs, centres, outside = problem.pixel_pairs(camera.world_to_camera)
+    distances = problem.pixel_distances(pairs, camera.world_to_camera, centres)
+    assert len(centres) > 0.9 * len(problem.boundary)
+    assert np.mean(np.sign(distances) == outside) > 0.97 and np.abs(distances).max() < 1.0
+
+
 def test_outline_field_halves_the_staircase_of_a_slanted_edge():
     """Half-planes at slants, as pixel-centre masks, at several sub-pixel offsets: the plain
     distance field's zero level wanders along the staircase; the outline field's by about half."""
@@ -95,8 +133,9 @@ def test_untextured_object_is_refined_by_its_silhouettes(tmp_path, synthetic):
     errors = np.array([pose_error(a, t) for a, t in zip(after, truth)])
     print(f"after: max {errors[:, 0].max():.3f} deg {errors[:, 1].max() * 1e3:.2f} mm, "
           f"mean {errors[:, 0].mean():.3f} deg {errors[:, 1].mean() * 1e3:.2f} mm")
-    assert errors[:, 0].mean() < 0.3 and errors[:, 0].max() < 0.6  # from 1 deg each
-    assert errors[:, 1].mean() < 0.0025  # from 4 mm each
+    # from 1 deg / 4 mm each; the distance-field fit alone left 0.200 deg / 1.96 mm (its
+    # staircase bias along the near-sphere's orbit), the pixel fit 0.043 deg / 0.36 mm
+    assert errors[:, 0].max() < 0.1 and errors[:, 1].max() < 0.001
     record = json.loads((folder.path / "data" / "poses" / "refinement.json").read_text())
     assert record["shot_000"]["target"] == "mask"
 

@@ -29,8 +29,9 @@ a well-kept implementation with guarantees no hand-written ICM has), then every 
 refitted on the lumitexels the labels give it (a glossy material's highlight texels and their
 neighbours that saw only its diffuse part together pin both parts), and the two steps alternate.
 The alternating rounds cut a graph of cells of ~9 neighbouring lumitexels
-(:func:`coarse_graph`, the same energy for labels constant per cell: ~10x fewer sites), and
-one cut of the full graph then places the boundaries lumitexel by lumitexel. Measured on the
+(:func:`coarse_graph`, the same energy for labels constant per cell: ~10x fewer sites, and
+never more than :data:`MAX_CELLS`), and one cut of the full graph then places the boundaries
+lumitexel by lumitexel, solved on a band of cells around them (:func:`band_cut`). Measured on the
 shared gourd: relighting 0.42 against 0.57 with every round on the full graph (fewer, larger
 regions and less churn between rounds); its fit stage took 104 s against 139 s (both with
 another fit running beside it on the 2 cores).
@@ -55,6 +56,14 @@ DECISIVE = 50.0
 DIFFUSE_RANGE = (2.0 ** -0.5, 2.0 ** 0.5)
 #: Side of the cells of the coarse cut (:func:`coarse_graph`), in median surface-graph edges.
 CELL_EDGES = 3.0
+#: About the most cells of the coarse cut (:func:`coarse_graph`): 2^17, as many as an object
+#: of ~1.2 M lumitexels has at :data:`CELL_EDGES`; a larger object gets larger cells.
+MAX_CELLS = 1 << 17
+#: Rings of cells around a boundary the band cut (:func:`band_cut`) may move it through.
+BAND_RINGS = 1
+#: A lumitexel whose data term prefers another label than its cell's by more than this share
+#: of its edges' Potts cost puts its cell into the band cut.
+DISSENT = 0.5
 #: Lobe exponent factors tried in the data term (the same +-41 %): roughness varies inside a
 #: material, and a texel whose samples see its lobe's tail must not pass for a lobe-free one
 #: because its lobe is a little narrower than its cluster's.
@@ -86,8 +95,9 @@ def surface_graph(position: np.ndarray, neighbours: int = 6) -> tuple[np.ndarray
     first = np.repeat(np.arange(count), k)
     second = index[:, 1:].ravel()
     length = distance[:, 1:].ravel()
-    pairs = np.stack([np.minimum(first, second), np.maximum(first, second)], axis=1)
-    pairs, unique = np.unique(pairs, axis=0, return_index=True)
+    # one int64 key per pair: np.unique on rows (axis=0) sorts a structured view, ~5x slower
+    key, unique = np.unique(np.minimum(first, second) * count + np.maximum(first, second), return_index=True)
+    pairs = np.stack([key // count, key % count], axis=1)
     length = length[unique]
     keep = pairs[:, 0] != pairs[:, 1]
     pairs, length = pairs[keep], length[keep]
@@ -206,11 +216,14 @@ def potts_weight(unary: np.ndarray, smoothness: float) -> float:
     return float(smoothness * np.median(best)) if len(best) else 0.0
 
 
-def coarse_graph(position: np.ndarray, edges: np.ndarray, weights: np.ndarray, cell_edges: float = CELL_EDGES):
+def coarse_graph(position: np.ndarray, edges: np.ndarray, weights: np.ndarray, cell_edges: float = CELL_EDGES,
+                 max_cells: int = MAX_CELLS):
     """Cells of nearby lumitexels and the graph between them, for a faster cut.
 
     Cells are the voxels of side ``cell_edges`` median edge lengths that hold lumitexels (about
-    ``cell_edges^2`` of them on a surface); two cells are joined by the summed weight of the
+    ``cell_edges^2`` of them on a surface), larger where that would make more than about
+    ``max_cells`` cells (the coarse cut then costs the same on any object; the band cut of
+    :func:`band_cut` places the boundaries); two cells are joined by the summed weight of the
     fine edges between them. For labels constant in every cell, the Potts energy of the cell
     graph (with summed data terms) is exactly the fine graph's, so a cut of ~10x fewer sites
     finds the regions, and one fine cut then places their boundaries texel by texel.
@@ -218,7 +231,8 @@ def coarse_graph(position: np.ndarray, edges: np.ndarray, weights: np.ndarray, c
     Parameters
     ----------
     position : (L, 3) float; edges : (E, 2) int, weights : (E,) float from :func:`surface_graph`.
-    cell_edges : float, cell side in median edge lengths.
+    cell_edges : float, least cell side in median edge lengths.
+    max_cells : int, about the most cells.
 
     Returns
     -------
@@ -229,14 +243,18 @@ def coarse_graph(position: np.ndarray, edges: np.ndarray, weights: np.ndarray, c
     if len(edges) == 0:
         return np.arange(len(position)), np.zeros((0, 2), np.int32), np.zeros(0)
     length = np.median(np.linalg.norm(position[edges[:, 0]] - position[edges[:, 1]], axis=1))
-    side = max(float(length) * cell_edges, 1e-12)
+    # a lumitexel covers about length^2 of surface: cells of side s hold ~(s / length)^2 of them
+    cells_side = max(float(cell_edges), float(np.sqrt(len(position) / max_cells)))
+    side = max(float(length) * cells_side, 1e-12)
     voxel = np.floor((position - position.min(axis=0)) / side).astype(np.int64)
-    _, cell = np.unique(voxel, axis=0, return_inverse=True)
+    extent = voxel.max(axis=0) + 1
+    _, cell = np.unique((voxel[:, 0] * extent[1] + voxel[:, 1]) * extent[2] + voxel[:, 2], return_inverse=True)
     cell = cell.ravel()
+    n_cells = int(cell.max()) + 1
     a, b = cell[edges[:, 0]], cell[edges[:, 1]]
     across = a != b
-    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)[across]
-    pairs, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    key, inverse = np.unique(np.minimum(a, b)[across] * n_cells + np.maximum(a, b)[across], return_inverse=True)
+    pairs = np.stack([key // n_cells, key % n_cells], axis=1)
     summed = np.bincount(inverse.ravel(), weights=np.asarray(weights, np.float64)[across], minlength=len(pairs))
     return cell, pairs.astype(np.int32), summed
 
@@ -272,6 +290,67 @@ def graph_cut(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, potts: 
     pairwise = (1 - np.eye(n_labels)).astype(np.int32)
     return gco.cut_general_graph(np.ascontiguousarray(edges, np.int32), weights_int, unary_int, pairwise,
                                  algorithm="expansion", down_weight_factor=1).astype(np.int32)
+
+
+def band_cut(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, potts: float, labels: np.ndarray,
+             cell: np.ndarray, cell_pairs: np.ndarray, rings: int = BAND_RINGS, dissent: float = DISSENT):
+    """The fine cut of :func:`graph_cut`, solved on the lumitexels near the coarse labels'
+    boundaries only; every other lumitexel keeps its cell's label.
+
+    The band is every cell beside a cell of another label, every cell holding a lumitexel that
+    prefers another label than its cell's by more than ``dissent`` of the Potts cost of all its
+    edges (a small patch of another material inside a cell), and ``rings`` rings of cells
+    around those. Edges from the band to the fixed lumitexels become data terms (their fixed
+    neighbour's label costs nothing, any other its weight), so inside the band the energy is
+    the full graph's. Measured on a 7.5 M-lumitexel object: the full cut took 193 s.
+
+    Parameters
+    ----------
+    unary : (L, C) float; edges : (E, 2) int32; weights : (E,) float; potts : float, as for
+        :func:`graph_cut`.
+    labels : (L,) int, the coarse cut's labels (constant in every cell).
+    cell : (L,) int; cell_pairs : (E', 2) int, from :func:`coarse_graph`.
+
+    Returns
+    -------
+    labels : (L,) int32; band : float, the fraction of the lumitexels the cut was solved on.
+    """
+    count, n_labels = unary.shape
+    labels = np.asarray(labels, np.int32)
+    n_cells = int(cell.max()) + 1
+    cell_label = np.zeros(n_cells, np.int32)
+    cell_label[cell] = labels
+    first, second = cell_pairs[:, 0], cell_pairs[:, 1]
+    band = np.zeros(n_cells, bool)
+    across = cell_label[first] != cell_label[second]
+    band[first[across]] = True
+    band[second[across]] = True
+    degree = np.bincount(edges.ravel(), weights=np.repeat(np.asarray(weights, np.float64), 2), minlength=count)
+    preference = unary[np.arange(count), labels] - unary.min(axis=1)
+    band[cell[preference > dissent * potts * degree]] = True
+    for _ in range(rings):
+        grown = band.copy()
+        grown[first[band[second]]] = True
+        grown[second[band[first]]] = True
+        band = grown
+    inside = band[cell]
+    if inside.all() or not inside.any():
+        cut = graph_cut(unary, edges, weights, potts) if inside.any() else labels
+        return cut.astype(np.int32), float(inside.mean())
+    index = np.full(count, -1, np.int64)
+    index[inside] = np.arange(int(inside.sum()))
+    sub_unary = np.array(unary[inside], dtype=np.float64)
+    for near, far in ((edges[:, 0], edges[:, 1]), (edges[:, 1], edges[:, 0])):
+        leaving = inside[near] & ~inside[far]
+        rows, cost = index[near[leaving]], potts * np.asarray(weights, np.float64)[leaving]
+        sub_unary += np.bincount(rows, weights=cost, minlength=len(sub_unary))[:, None]
+        sub_unary -= np.bincount(rows * n_labels + labels[far[leaving]], weights=cost,
+                                 minlength=sub_unary.size).reshape(sub_unary.shape)
+    both = inside[edges[:, 0]] & inside[edges[:, 1]]
+    sub_edges = np.stack([index[edges[both, 0]], index[edges[both, 1]]], axis=1).astype(np.int32)
+    out = labels.copy()
+    out[inside] = graph_cut(sub_unary, sub_edges, np.asarray(weights)[both], potts)
+    return out, float(inside.mean())
 
 
 def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0, rounds: int = 4,
@@ -338,10 +417,11 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
             progress((round_index + 1) / rounds)
         if changed < epsilon:
             break
-    if len(params) > 1:  # boundaries texel by texel: one cut of the fine graph
+    if len(params) > 1:  # boundaries texel by texel: one cut of the fine graph, near them
         unary, potts = unary_terms(len(history))
-        used, labels = np.unique(graph_cut(unary, edges, weights, potts), return_inverse=True)
+        fine, band = band_cut(unary, edges, weights, potts, labels, cell, cell_pairs)
+        used, labels = np.unique(fine, return_inverse=True)
         labels = labels.astype(np.int32)
         params = params[used]
-        history.append({"labels": int(len(params)), "changed": None, "potts": potts, "fine": True})
+        history.append({"labels": int(len(params)), "changed": None, "potts": potts, "fine": True, "band": band})
     return params, labels, history

@@ -112,6 +112,32 @@ def test_coarse_graph_keeps_the_potts_energy_of_labels_constant_per_cell():
     assert coarse_cut == pytest.approx(fine_cut)
 
 
+def test_coarse_graph_caps_its_cells_and_band_cut_equals_the_full_cut():
+    """Twins on 3600 lumitexels, cut coarsely with at most ~100 cells (~36 lumitexels each): the
+    band cut, solved near the coarse boundaries only, reaches the full fine cut's energy."""
+    data, position = _twins(seed=2)
+    edges, weights = lb.surface_graph(position)
+    unary = lb.data_terms(np.stack([ENAMEL, MATTE]), data.offsets, data.u, data.v, data.r)
+    potts = lb.potts_weight(unary, 1.0)
+    cell, cell_pairs, cell_weights = lb.coarse_graph(position, edges, weights, max_cells=100)
+    n_cells = cell.max() + 1
+    assert 60 < n_cells < 160
+    capped = np.minimum(unary - unary.min(axis=1, keepdims=True), lb.DECISIVE * potts)
+    summed = np.zeros((n_cells, 2))
+    np.add.at(summed, cell, capped)
+    coarse = lb.graph_cut(summed, cell_pairs, cell_weights, potts, decisive=np.inf)[cell]
+    band, fraction = lb.band_cut(unary, edges, weights, potts, coarse, cell, cell_pairs)
+    full = lb.graph_cut(unary, edges, weights, potts)
+
+    def energy(labels):
+        return unary[np.arange(len(labels)), labels].sum() + potts * weights[labels[edges[:, 0]] != labels[edges[:, 1]]].sum()
+
+    assert 0.05 < fraction < 0.9  # the band is a part of the surface
+    assert energy(band) < energy(coarse)
+    assert energy(band) == pytest.approx(energy(full), rel=1e-3)
+    assert np.mean(band == full) > 0.99
+
+
 def test_label_terms_equal_one_pass_per_lobe_width_and_censoring():
     """The fused kernel (one log shared by the widths, evidence in the same pass) against the
     passes it replaced: :func:`fitting.free_diffuse_errors` once per lobe width, the lobe-free

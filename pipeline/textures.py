@@ -97,10 +97,44 @@ def fill_nearest(values: np.ndarray, known: np.ndarray, target: np.ndarray,
     filled : same shape and dtype as ``values``.
     """
     out = np.array(values, copy=True)
-    rows, cols = nearest_source(known, max_distance)
-    fill = np.asarray(target, dtype=bool) & ~np.asarray(known, dtype=bool) & (rows >= 0)
-    out[fill] = out[rows[fill], cols[fill]]
+    rows, cols, source_rows, source_cols = nearest_known(known, target, max_distance)
+    out[rows, cols] = out[source_rows, source_cols]
     return out
+
+
+def nearest_known(known: np.ndarray, target: np.ndarray, max_distance: float = np.inf):
+    """The nearest ``known`` texel (Euclidean) of every ``target`` texel that is not known.
+
+    Only the texels to fill are looked up, in a KD-tree of the known texels beside an unknown
+    one (the nearest known texel of an unknown texel is always such a border texel): a
+    distance transform of the whole image did the same for every texel, ~2.4 s per map of
+    4000² where the gutter is a few per cent of it.
+
+    Parameters
+    ----------
+    known, target : (h, w) bool.
+    max_distance : targets farther than this (texels) from every known texel are left out.
+
+    Returns
+    -------
+    rows, cols, source_rows, source_cols : (n,) int64, the targets found and their sources.
+    """
+    from scipy.spatial import cKDTree
+
+    known = np.asarray(known, dtype=bool)
+    rows, cols = np.nonzero(np.asarray(target, dtype=bool) & ~known)
+    padded = np.pad(known, 1, constant_values=True)
+    border = known & ~(padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:])
+    border_rows, border_cols = np.nonzero(border)
+    if not len(rows) or not len(border_rows):
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty, empty
+    distance, nearest = cKDTree(np.stack([border_rows, border_cols], axis=1)).query(
+        np.stack([rows, cols], axis=1), distance_upper_bound=max_distance * (1 + 1e-9) + 1e-9)  # the bound is strict
+    found = np.isfinite(distance)
+    nearest = nearest[found]
+    return (rows[found].astype(np.int64), cols[found].astype(np.int64), border_rows[nearest].astype(np.int64),
+            border_cols[nearest].astype(np.int64))
 
 
 def gutter_mask(surface: np.ndarray, gutter: int) -> np.ndarray:

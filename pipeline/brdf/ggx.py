@@ -260,8 +260,13 @@ def fit_blends(basis_params: np.ndarray, cluster: np.ndarray, weights: np.ndarra
     if n and clusters:
         pa, pb, gram, aa, ab, bb = basis_projections(basis_params)
         shape = (len(ROUGHNESS_GRID), len(METALNESS_GRID), len(F0_GRID))
-        _fit_kernel(pa, pb, gram, aa, ab, bb, cluster, weights, np.array(shape), np.array(COARSE_STEP),
-                    out_g, base, sse, total)
+        coarse = _coarse_points(shape, COARSE_STEP)
+        # the coarse pass reads its grid points contiguously per basis (C, 3, B, G_coarse): its
+        # loops over grid points then vectorise (the fine pass reads a few points per texel)
+        pa_coarse = np.ascontiguousarray(np.transpose(pa[:, :, coarse], (0, 1, 3, 2)))
+        pb_coarse = np.ascontiguousarray(np.transpose(pb[:, :, coarse], (0, 1, 3, 2)))
+        _fit_kernel(pa, pb, pa_coarse, pb_coarse, coarse, gram, aa, ab, bb, cluster, weights, np.array(shape),
+                    np.array(COARSE_STEP), out_g, base, sse, total)
     r, m, f = _grid()
     residual = np.sqrt(np.divide(np.maximum(sse, 0.0), total, out=np.zeros(n), where=total > 0))
     return FallbackFit(base.astype(np.float32), m[out_g].astype(np.float32), f[out_g].astype(np.float32),
@@ -285,37 +290,77 @@ def _grid_error(pa, pb, gram_yy, aa, ab, bb, c, w, g, base_out):
     return total
 
 
+def _coarse_points(shape, step) -> np.ndarray:
+    """Flat indices ``(G_coarse,)`` of the coarse grid, in the order (roughness, metalness, f0)."""
+    i, j, k = np.meshgrid(np.arange(0, shape[0], step[0]), np.arange(0, shape[1], step[1]),
+                          np.arange(0, shape[2], step[2]), indexing="ij")
+    return ((i * shape[1] + j) * shape[2] + k).ravel().astype(np.int64)
+
+
+#: Texels per task of :func:`_fit_kernel` (its scratch arrays are allocated once per task).
+FIT_BLOCK = 256
+
+
 @njit(parallel=prange_only(), cache=True)
-def _fit_kernel(pa, pb, gram, aa, ab, bb, cluster, weights, shape, step, out_g, base, sse, total):
+def _fit_kernel(pa, pb, pa_coarse, pb_coarse, coarse, gram, aa, ab, bb, cluster, weights, shape, step,
+                out_g, base, sse, total):
     """Coarse grid, then the fine grid's neighbours of the coarse optimum, per texel."""
+    n = cluster.shape[0]
+    for block in prange((n + FIT_BLOCK - 1) // FIT_BLOCK):
+        ya = np.empty((3, coarse.shape[0]))
+        yb = np.empty((3, coarse.shape[0]))
+        errors = np.empty(coarse.shape[0])
+        for t in range(block * FIT_BLOCK, min(n, (block + 1) * FIT_BLOCK)):
+            _fit_one(pa, pb, pa_coarse, pb_coarse, coarse, gram, aa, ab, bb, cluster[t], weights[t], shape, step,
+                     ya, yb, errors, t, out_g, base, sse, total)
+
+
+@njit(cache=True)
+def _fit_one(pa, pb, pa_coarse, pb_coarse, coarse, gram, aa, ab, bb, c, w, shape, step, ya, yb, errors, t,
+             out_g, base, sse, total):
+    """:func:`_fit_kernel` for texel ``t`` of cluster ``c`` and weights ``w (B,)``. The coarse
+    errors are the same sums as :func:`_grid_error`'s, in the same order (same bits)."""
     nr, nm, nf = shape[0], shape[1], shape[2]
-    for t in prange(cluster.shape[0]):
-        c = cluster[t]
-        w = weights[t]
-        yy = np.zeros(3)
-        for ch in range(3):
-            for i in range(w.shape[0]):
-                for j in range(w.shape[0]):
-                    yy[ch] += w[i] * w[j] * gram[c, ch, i, j]
-        total[t] = yy[0] + yy[1] + yy[2]
-        colour = np.zeros(3)
-        best = np.inf
-        best_g = 0
-        best_ijk = (0, 0, 0)
-        for i in range(0, nr, step[0]):
-            for j in range(0, nm, step[1]):
-                for k in range(0, nf, step[2]):
-                    g = (i * nm + j) * nf + k
-                    e = _grid_error(pa, pb, yy, aa, ab, bb, c, w, g, colour)
-                    if e < best:
-                        best, best_g, best_ijk = e, g, (i, j, k)
-        i0, j0, k0 = best_ijk
-        for i in range(max(0, i0 - step[0] + 1), min(nr, i0 + step[0])):
-            for j in range(max(0, j0 - step[1] + 1), min(nm, j0 + step[1])):
-                for k in range(max(0, k0 - step[2] + 1), min(nf, k0 + step[2])):
-                    g = (i * nm + j) * nf + k
-                    e = _grid_error(pa, pb, yy, aa, ab, bb, c, w, g, colour)
-                    if e < best:
-                        best, best_g = e, g
-        out_g[t] = best_g
-        sse[t] = _grid_error(pa, pb, yy, aa, ab, bb, c, w, best_g, base[t])
+    n_coarse = coarse.shape[0]
+    yy = np.zeros(3)
+    for ch in range(3):
+        for i in range(w.shape[0]):
+            for j in range(w.shape[0]):
+                yy[ch] += w[i] * w[j] * gram[c, ch, i, j]
+    total[t] = yy[0] + yy[1] + yy[2]
+    for ch in range(3):
+        for g in range(n_coarse):
+            ya[ch, g] = 0.0
+            yb[ch, g] = 0.0
+        for k in range(w.shape[0]):
+            wk = w[k]
+            for g in range(n_coarse):
+                ya[ch, g] += wk * pa_coarse[c, ch, k, g]
+                yb[ch, g] += wk * pb_coarse[c, ch, k, g]
+    for g in range(n_coarse):
+        errors[g] = 0.0
+    for ch in range(3):
+        for g in range(n_coarse):
+            full = coarse[g]
+            a = ya[ch, g] - ab[full]
+            colour = a / aa[full] if aa[full] > 0 else 0.0
+            colour = min(max(colour, 0.0), BASE_MAX)
+            errors[g] += yy[ch] - 2.0 * yb[ch, g] + bb[full] - 2.0 * colour * a + colour * colour * aa[full]
+    best = np.inf
+    best_g = 0
+    for g in range(n_coarse):
+        if errors[g] < best:
+            best, best_g = errors[g], coarse[g]
+    i0 = best_g // (nm * nf)
+    j0 = (best_g // nf) % nm
+    k0 = best_g % nf
+    colour = np.zeros(3)
+    for i in range(max(0, i0 - step[0] + 1), min(nr, i0 + step[0])):
+        for j in range(max(0, j0 - step[1] + 1), min(nm, j0 + step[1])):
+            for k in range(max(0, k0 - step[2] + 1), min(nf, k0 + step[2])):
+                g = (i * nm + j) * nf + k
+                e = _grid_error(pa, pb, yy, aa, ab, bb, c, w, g, colour)
+                if e < best:
+                    best, best_g = e, g
+    out_g[t] = best_g
+    sse[t] = _grid_error(pa, pb, yy, aa, ab, bb, c, w, best_g, base[t])

@@ -485,3 +485,19 @@ def test_preview_reader_sees_the_preview_maps_through_st(strip):
         texture = surface.GetInput(name).GetConnectedSources()[0][0].source
         pixels = read_float(Path(UsdShade.Shader(texture.GetPrim()).GetInput("file").Get().resolvedPath))
         np.testing.assert_allclose(values[name], pixels[rows, cols, :values[name].shape[1]], rtol=1e-6)
+
+
+def test_nearest_known_texel_is_as_near_as_the_distance_transform_says():
+    """The KD-tree over the known set's border finds, for every texel to fill, a known texel at
+    the Euclidean distance the full distance transform gives; ``max_distance`` is inclusive."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    known = ndimage.binary_dilation(rng.random((120, 90)) < 0.01, iterations=3)
+    target = ~known
+    rows, cols, source_rows, source_cols = textures.nearest_known(known, target)
+    assert len(rows) == target.sum() and known[source_rows, source_cols].all()
+    expected = ndimage.distance_transform_edt(~known)[rows, cols]
+    np.testing.assert_allclose(np.hypot(rows - source_rows, cols - source_cols), expected, rtol=1e-12)
+    near = textures.nearest_known(known, target, 2.0)[0]
+    assert len(near) == np.sum(target & (ndimage.distance_transform_edt(~known) <= 2.0))

@@ -31,7 +31,8 @@ neighbours that saw only its diffuse part together pin both parts), and the two 
 The alternating rounds cut a graph of cells of ~9 neighbouring lumitexels
 (:func:`coarse_graph`, the same energy for labels constant per cell: ~10x fewer sites, and
 never more than :data:`MAX_CELLS`), and one cut of the full graph then places the boundaries
-lumitexel by lumitexel, solved on a band of cells around them (:func:`band_cut`). Measured on the
+lumitexel by lumitexel, on an object of over a million lumitexels solved on a band of cells
+around them (:func:`band_cut`). Measured on the
 shared gourd: relighting 0.42 against 0.57 with every round on the full graph (fewer, larger
 regions and less churn between rounds); its fit stage took 104 s against 139 s (both with
 another fit running beside it on the 2 cores).
@@ -59,6 +60,12 @@ CELL_EDGES = 3.0
 #: About the most cells of the coarse cut (:func:`coarse_graph`): 2^17, as many as an object
 #: of ~1.2 M lumitexels has at :data:`CELL_EDGES`; a larger object gets larger cells.
 MAX_CELLS = 1 << 17
+#: Lumitexels above which the fine cut is solved on a band (:func:`band_cut`); below, on the
+#: whole graph (~15 s at 2^20). The band reaches the full cut's energy (1e-6 on 7.5 M
+#: lumitexels) but not its local optimum exactly: on the shared gourd and merl_gourd (~430 k)
+#: it moved the relighting by -0.1 %, +0.1 % and -0.9 %, and merl_gourd's 99.9th-percentile
+#: brightness ratio from 1.29 to 2.56, so smaller objects keep the full cut.
+BAND_ABOVE = 1 << 20
 #: Rings of cells around a boundary the band cut (:func:`band_cut`) may move it through.
 BAND_RINGS = 1
 #: A lumitexel whose data term prefers another label than its cell's by more than this share
@@ -419,7 +426,10 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
             break
     if len(params) > 1:  # boundaries texel by texel: one cut of the fine graph, near them
         unary, potts = unary_terms(len(history))
-        fine, band = band_cut(unary, edges, weights, potts, labels, cell, cell_pairs)
+        if len(labels) > BAND_ABOVE:
+            fine, band = band_cut(unary, edges, weights, potts, labels, cell, cell_pairs)
+        else:
+            fine, band = graph_cut(unary, edges, weights, potts), 1.0
         used, labels = np.unique(fine, return_inverse=True)
         labels = labels.astype(np.int32)
         params = params[used]

@@ -181,7 +181,7 @@ def pair_twins(params) -> np.ndarray:
     return twin_of
 
 
-def neutralise_twins(unary, probed, twin_of) -> np.ndarray:
+def neutralise_twins(unary, probed, twin_of, copy: bool = True) -> np.ndarray:
     """Equal data terms for twin candidates where a lumitexel's samples cannot tell them apart.
 
     Parameters
@@ -190,12 +190,15 @@ def neutralise_twins(unary, probed, twin_of) -> np.ndarray:
     twin_of : (C,) int, for each candidate the index of the glossy candidate it is the lobe-free
         twin of, or -1.
 
+    copy : bool, False to change a float64 ``unary`` in place (a copy of a 7.5 M x 18 table is a
+        gigabyte).
+
     Returns
     -------
-    (L, C) float64, a copy with ``D_i(twin) = D_i(glossy) = min of the two`` wherever lumitexel
-    ``i`` has no sample in the glossy candidate's lobe.
+    (L, C) float64, with ``D_i(twin) = D_i(glossy) = min of the two`` wherever lumitexel ``i``
+    has no sample in the glossy candidate's lobe.
     """
-    out = np.array(unary, dtype=np.float64)
+    out = np.array(unary, dtype=np.float64) if copy else np.asarray(unary, dtype=np.float64)
     for twin, glossy in enumerate(np.asarray(twin_of)):
         if glossy < 0:
             continue
@@ -299,6 +302,21 @@ def graph_cut(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, potts: 
                                  algorithm="expansion", down_weight_factor=1).astype(np.int32)
 
 
+def cell_sums(unary: np.ndarray, cell: np.ndarray, potts: float) -> np.ndarray:
+    """Every cell's summed data terms ``(n_cells, C)``, each lumitexel's relative to its best and
+    capped at :data:`DECISIVE` Potts units as :func:`graph_cut` caps them (uncapped without a
+    Potts weight). One label at a time: a relative copy of the whole table was a gigabyte on a
+    7.5 M-lumitexel object."""
+    best = unary.min(axis=1)
+    cap = DECISIVE * potts if potts > 0 else np.inf
+    n_cells = int(cell.max()) + 1 if len(cell) else 0
+    out = np.empty((n_cells, unary.shape[1]))
+    for label in range(unary.shape[1]):
+        relative = unary[:, label] - best if potts > 0 else unary[:, label]
+        out[:, label] = np.bincount(cell, weights=np.minimum(relative, cap), minlength=n_cells)
+    return out
+
+
 def band_cut(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, potts: float, labels: np.ndarray,
              cell: np.ndarray, cell_pairs: np.ndarray, rings: int = BAND_RINGS, dissent: float = DISSENT):
     """The fine cut of :func:`graph_cut`, solved on the lumitexels near the coarse labels'
@@ -390,11 +408,9 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
     params = np.array(params, dtype=np.float64)
     counts = np.diff(offsets)
     measured = counts > 0
-    import scipy.sparse as sparse
 
     edges, weights = surface_graph(position, neighbours)
     cell, cell_pairs, cell_weights = coarse_graph(position, edges, weights)
-    gather = sparse.csr_matrix((np.ones(len(cell)), (cell, np.arange(len(cell)))), shape=(int(cell.max()) + 1, len(cell)))
     labels = np.full(len(counts), -1, np.int32)
     history = []
     lobes = (params.shape[-1] - 1) // 3
@@ -406,14 +422,13 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
         if twins:
             twin_of = np.asarray(twin_of, np.int64) if round_index == 0 else pair_twins(params)
         if twins and np.any(twin_of >= 0):
-            unary = neutralise_twins(unary, probed, twin_of)
+            unary = neutralise_twins(unary, probed, twin_of, copy=False)
         return unary, potts_weight(unary[measured], smoothness)
 
     for round_index in range(rounds):
         unary, potts = unary_terms(round_index)
         # the regions on the cell graph: each lumitexel's terms capped as in graph_cut, summed per cell
-        capped = np.minimum(unary - unary.min(axis=1, keepdims=True), DECISIVE * potts) if potts > 0 else unary
-        cut = graph_cut(np.asarray(gather @ capped), cell_pairs, cell_weights, potts, decisive=np.inf)[cell]
+        cut = graph_cut(cell_sums(unary, cell, potts), cell_pairs, cell_weights, potts, decisive=np.inf)[cell]
         changed = float(np.mean(cut != labels))  # both numbered by the rows of ``params``
         used, labels = np.unique(cut, return_inverse=True)  # labels in use, renumbered
         labels = labels.astype(np.int32)

@@ -138,6 +138,24 @@ def test_coarse_graph_caps_its_cells_and_band_cut_equals_the_full_cut():
     assert np.mean(band == full) > 0.99
 
 
+def test_coherent_labels_of_a_large_object_cut_a_band_as_well_as_the_whole_graph(monkeypatch):
+    """The path of objects above BAND_ABOVE lumitexels (coarse cells capped, the last cut on a
+    band with its data terms only there, lambda from a sample), forced on 3600 lumitexels: the
+    twins come out as pure as with the whole graph's cut."""
+    data, position = _twins(seed=1)
+    merged, lobe_only = MATTE.copy(), ENAMEL.copy()
+    lobe_only[:, 0] = 0.0
+    start = np.stack([merged, lobe_only])
+    _, whole, _ = lb.coherent_labels(start, data.offsets, data.u, data.v, data.r, position, rounds=4)
+    monkeypatch.setattr(lb, "BAND_ABOVE", 100)
+    monkeypatch.setattr(lb, "MAX_CELLS", 150)
+    monkeypatch.setattr(lb, "POTTS_SAMPLE", 1000)
+    _, banded, history = lb.coherent_labels(start, data.offsets, data.u, data.v, data.r, position, rounds=4)
+    assert history[-1]["fine"] and 0.0 < history[-1]["band"] < 1.0
+    purity_whole, purity_band = _purity(whole, data.material), _purity(banded, data.material)
+    assert purity_band.min() >= purity_whole.min() - 0.02, (purity_whole, purity_band)
+
+
 def test_label_terms_equal_one_pass_per_lobe_width_and_censoring():
     """The fused kernel (one log shared by the widths, evidence in the same pass) against the
     passes it replaced: :func:`fitting.free_diffuse_errors` once per lobe width, the lobe-free

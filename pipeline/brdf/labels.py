@@ -73,6 +73,9 @@ BAND_RINGS = 1
 #: A lumitexel whose data term prefers another label than its cell's by more than this share
 #: of its edges' Potts cost puts its cell into the band cut.
 DISSENT = 0.5
+#: Points per k-nearest-neighbour query of :func:`surface_graph` (bounds its tables: at 7.5 M
+#: points the whole query and its pair arrays peaked 3.5 GB above the data).
+GRAPH_CHUNK = 1 << 20
 #: Lobe exponent factors tried in the data term (the same +-41 %): roughness varies inside a
 #: material, and a texel whose samples see its lobe's tail must not pass for a lobe-free one
 #: because its lobe is a little narrower than its cluster's.
@@ -100,18 +103,26 @@ def surface_graph(position: np.ndarray, neighbours: int = 6) -> tuple[np.ndarray
     k = min(int(neighbours), count - 1)
     if k < 1:
         return np.zeros((0, 2), np.int32), np.zeros(0)
-    distance, index = cKDTree(position).query(position, k + 1)
-    first = np.repeat(np.arange(count), k)
-    second = index[:, 1:].ravel()
-    length = distance[:, 1:].ravel()
-    # one int64 key per pair: np.unique on rows (axis=0) sorts a structured view, ~5x slower
-    key, unique = np.unique(np.minimum(first, second) * count + np.maximum(first, second), return_index=True)
-    pairs = np.stack([key // count, key % count], axis=1)
-    length = length[unique]
-    keep = pairs[:, 0] != pairs[:, 1]
-    pairs, length = pairs[keep], length[keep]
+    tree = cKDTree(position)
+    keys, lengths = [], []
+    for start in range(0, count, GRAPH_CHUNK):  # the query's (n, k+1) tables, a chunk at a time
+        distance, index = tree.query(position[start:start + GRAPH_CHUNK], k + 1)
+        first = np.repeat(np.arange(start, start + len(index)), k)
+        second = index[:, 1:].ravel()
+        # one int64 key per pair: np.unique on rows (axis=0) sorts a structured view, ~5x slower
+        keys.append(np.minimum(first, second) * count + np.maximum(first, second))
+        lengths.append(distance[:, 1:].ravel())
+    del tree, distance, index, first, second
+    key, unique = np.unique(np.concatenate(keys), return_index=True)
+    del keys
+    length = np.concatenate(lengths)[unique]
+    del lengths, unique
+    first, second = (key // count).astype(np.int32), (key % count).astype(np.int32)
+    del key
+    keep = first != second
+    pairs, length = np.stack([first[keep], second[keep]], axis=1), length[keep]
     scale = max(float(np.median(length)), 1e-12) if len(length) else 1.0
-    return pairs.astype(np.int32), np.exp(-0.5 * (length / scale) ** 2)
+    return pairs, np.exp(-0.5 * (length / scale) ** 2)
 
 
 def label_terms(params, offsets, u, v, r, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, sel=None):

@@ -46,7 +46,6 @@ from __future__ import annotations
 import numpy as np
 
 from . import fitting as ft
-from . import lafortune as lf
 from . import plausibility as pl
 
 #: Integer resolution of one Potts unit in :func:`graph_cut`.

@@ -9,9 +9,9 @@ import pytest
 
 from pipeline import conventions, runner, usdio
 from pipeline.acquisition import silhouettes
-from pipeline.acquisition.scenes import icosphere, ingest, perturb_pose, pose_error
+from pipeline.acquisition.scenes import icosphere, perturb_pose, pose_error
 from pipeline.stages import poses as poses_stage
-from pipeline.synth import SynthConfig, look_at, write_capture
+from pipeline.synth import SynthConfig, look_at
 
 #: One glossy material, no variation: nothing for SIFT to match. Masks from the renderer.
 UNTEXTURED = SynthConfig(shape="blob", shots=6, heldout=0, width=320, height=320, materials=1, variation=0.0,

@@ -56,31 +56,6 @@ def chart_coverage(corner_st: np.ndarray, width: int, height: int) -> np.ndarray
 
 
 # --------------------------------------------------------------------------- gutters
-def nearest_source(known: np.ndarray, max_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
-    """For every texel, the nearest texel of ``known`` (Euclidean) and whether it is close enough.
-
-    Parameters
-    ----------
-    known : (h, w) bool, texels carrying data.
-    max_distance : texels farther than this (in texels) from every known texel get no source.
-
-    Returns
-    -------
-    rows, cols : (h, w) int, the nearest known texel (itself for known texels); -1 where
-        there is none within ``max_distance`` (or ``known`` is empty).
-    """
-    known = np.asarray(known, dtype=bool)
-    if not known.any():
-        minus = np.full(known.shape, -1, dtype=np.int64)
-        return minus, minus.copy()
-    distance, (rows, cols) = ndimage.distance_transform_edt(~known, return_indices=True)
-    far = distance > max_distance
-    rows, cols = rows.astype(np.int64), cols.astype(np.int64)
-    rows[far] = -1
-    cols[far] = -1
-    return rows, cols
-
-
 def fill_nearest(values: np.ndarray, known: np.ndarray, target: np.ndarray,
                  max_distance: float = np.inf) -> np.ndarray:
     """Copy into ``target`` texels the value of the nearest ``known`` texel (a copy of ``values``).
@@ -96,8 +71,15 @@ def fill_nearest(values: np.ndarray, known: np.ndarray, target: np.ndarray,
     -------
     filled : same shape and dtype as ``values``.
     """
+    return fill_from(values, nearest_known(known, target, max_distance))
+
+
+def fill_from(values: np.ndarray, sources: tuple) -> np.ndarray:
+    """A copy of ``values (h, w) or (h, w, c)`` with each texel of ``sources`` (from
+    :func:`nearest_known`: rows, cols, source rows, source cols) set to its source's value;
+    maps that share their known texels and targets share one lookup."""
+    rows, cols, source_rows, source_cols = sources
     out = np.array(values, copy=True)
-    rows, cols, source_rows, source_cols = nearest_known(known, target, max_distance)
     out[rows, cols] = out[source_rows, source_cols]
     return out
 
@@ -193,13 +175,12 @@ def texel_images(texel: np.ndarray, cluster: np.ndarray, weights: np.ndarray, wi
     surface = measured if surface is None else (np.asarray(surface, dtype=bool) | measured)
     missing = surface & ~measured
     if missing.any():
-        source_rows, source_cols = nearest_source(measured)
-        cluster_image[missing] = cluster_image[source_rows[missing], source_cols[missing]]
-        weight_image[missing] = weight_image[source_rows[missing], source_cols[missing]]
+        sources = nearest_known(measured, missing)
+        cluster_image, weight_image = fill_from(cluster_image, sources), fill_from(weight_image, sources)
     return cluster_image, weight_image, surface, int(missing.sum())
 
 
-def index_texture(cluster_image: np.ndarray, surface: np.ndarray, gutter: int) -> np.ndarray:
+def index_texture(cluster_image: np.ndarray, surface: np.ndarray, gutter: int, sources: tuple | None = None) -> np.ndarray:
     """The cluster-index texture: surface ids, gutter = id of the nearest surface texel.
 
     Parameters
@@ -207,6 +188,8 @@ def index_texture(cluster_image: np.ndarray, surface: np.ndarray, gutter: int) -
     cluster_image : (h, w) int, cluster id on surface texels.
     surface : (h, w) bool.
     gutter : gutter width in texels.
+    sources : optional :func:`gutter_sources` of ``surface`` and ``gutter`` (the preview maps
+        fill the same gutter from the same texels).
 
     Returns
     -------
@@ -215,8 +198,13 @@ def index_texture(cluster_image: np.ndarray, surface: np.ndarray, gutter: int) -
     if cluster_image[surface].size and cluster_image[surface].max() >= EMPTY_INDEX:
         raise ValueError(f"cluster ids must be below {EMPTY_INDEX} (the empty index)")
     index = np.where(surface, cluster_image, EMPTY_INDEX)
-    index = fill_nearest(index, surface, gutter_mask(surface, gutter), gutter)
+    index = fill_from(index, gutter_sources(surface, gutter) if sources is None else sources)
     return index.astype(np.uint16)
+
+
+def gutter_sources(surface: np.ndarray, gutter: int) -> tuple:
+    """:func:`nearest_known` of the :func:`gutter_mask` texels among the ``surface`` texels."""
+    return nearest_known(surface, gutter_mask(surface, gutter), gutter)
 
 
 def weight_texture(index: np.ndarray, weight_image: np.ndarray, surface: np.ndarray,

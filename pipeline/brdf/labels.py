@@ -447,18 +447,18 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
     twins = twin_of is not None
 
     def unary_terms(round_index, sel=None):
-        """Data terms of the lumitexels ``sel`` (None: all) and lambda (over the measured ones
-        among them)."""
+        """Data terms of the lumitexels ``sel`` (None: all), twins neutralised."""
         nonlocal twin_of
         unary, probed = label_terms(params, offsets, u, v, r, intensity_weight, sel=sel)
         if twins:
             twin_of = np.asarray(twin_of, np.int64) if round_index == 0 else pair_twins(params)
         if twins and np.any(twin_of >= 0):
             unary = neutralise_twins(unary, probed, twin_of, copy=False)
-        return unary, potts_weight(unary[measured if sel is None else measured[sel]], smoothness)
+        return unary
 
     for round_index in range(rounds):
-        unary, potts = unary_terms(round_index)
+        unary = unary_terms(round_index)
+        potts = potts_weight(unary[measured], smoothness)
         # the regions on the cell graph: each lumitexel's terms capped as in graph_cut, summed per cell
         cut = graph_cut(cell_sums(unary, cell, potts), cell_pairs, cell_weights, potts, decisive=np.inf)[cell]
         changed = float(np.mean(cut != labels))  # both numbered by the rows of ``params``
@@ -480,12 +480,13 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
             sample = np.zeros(len(labels), bool)
             sample[np.flatnonzero(measured)[::max(1, int(measured.sum()) // POTTS_SAMPLE)]] = True
             rows = np.flatnonzero(inside | sample)
-            unary_rows, _ = unary_terms(len(history), rows)
+            unary_rows = unary_terms(len(history), rows)
             potts = potts_weight(unary_rows[sample[rows]], smoothness)
             fine = cut_band(unary_rows[inside[rows]], inside, edges, weights, potts, labels)
             band = float(inside.mean())
         else:
-            unary, potts = unary_terms(len(history))
+            unary = unary_terms(len(history))
+            potts = potts_weight(unary[measured], smoothness)
             fine, band = graph_cut(unary, edges, weights, potts), 1.0
         used, labels = np.unique(fine, return_inverse=True)
         labels = labels.astype(np.int32)

@@ -205,7 +205,8 @@ def write_maps(folder: Path, inputs: AssetInputs, config: Config) -> Maps:
     cluster_image, weight_image, surface, filled = textures.texel_images(
         inputs.texel, inputs.cluster, inputs.weights, inputs.width, inputs.height, coverage)
     gutter = textures.gutter_mask(surface, config.gutter)
-    index = textures.index_texture(cluster_image, surface, config.gutter)
+    sources = textures.nearest_known(surface, gutter, config.gutter)  # the index's and the previews' gutter
+    index = textures.index_texture(cluster_image, surface, config.gutter, sources)
     index_path = textures.write_index(folder / f"index.{config.index_format}", index)
 
     clusters = inputs.shape[0]
@@ -220,7 +221,7 @@ def write_maps(folder: Path, inputs: AssetInputs, config: Config) -> Maps:
         values = textures.preview_values(inputs.basis_params, cluster_image, weight_image, surface)
     preview = {}
     for key in PREVIEW_MAPS + (("residual",) if "residual" in values else ()):
-        filled_map = textures.fill_nearest(values[key], surface, gutter, config.gutter)
+        filled_map = textures.fill_from(values[key], sources)
         preview[key] = textures.write_float(folder / f"preview_{key}.exr", filled_map, "half")
 
     extra = []

@@ -170,6 +170,52 @@ def cap_brdf_peaks(params, cap) -> np.ndarray:
     return p
 
 
+def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Every lobe of every BRDF with one shape in all colour channels, scaled per channel.
+
+    Lafortune lobes are fitted per channel (seed eq. 2), so a channel whose samples all lie in
+    its lobe's tail can take any sharper, stronger lobe that matches them there: its highlight
+    then has another colour than the one every sample saw. Measured on the shared MERL gourd:
+    a brass label whose blue lobe reached N 10 000 with a peak 66x its red one, while its blue
+    samples were a quarter of its red ones (a held-out render 67x too blue, relighting 38 on that
+    shot). A lobe's width and direction are the material's roughness, the same in every channel;
+    its colour is a factor. So each lobe takes the shape (``Cxy``, ``Cz``, ``N``) of the channel
+    where it is strongest over the samples, and every other channel takes that shape times the
+    least-squares factor of its own lobe on it (``k (C . x)^N = (k^(1/N) C . x)^N``: exact in
+    the model). The diffuse terms are kept; channels that already share a shape do not change.
+
+    Parameters
+    ----------
+    params : (..., 3, P) float BRDFs.
+    u, v : (S, 3) float light / view directions of the samples the BRDFs were fitted to.
+
+    Returns
+    -------
+    (..., 3, P) float64.
+    """
+    out = np.array(params, dtype=np.float64)
+    lobes = lf.lobe_count(out)
+    if lobes == 0 or len(u) == 0:
+        return out
+    flat = out.reshape(-1, 3, out.shape[-1])
+    for brdf in flat:  # a handful of BRDFs per cluster
+        for k in range(lobes):
+            cxy, cz, n = (slice(1 + 3 * k + a, 2 + 3 * k + a) for a in range(3))
+            single = np.zeros((3, 4))
+            single[:, 1:] = brdf[:, 1 + 3 * k:4 + 3 * k]
+            value = lf.evaluate(single, u, v).astype(np.float64)  # (S, 3): the lobe alone
+            power = (value ** 2).sum(axis=0)
+            ref = int(np.argmax(power))
+            if not power[ref] > 0:
+                continue
+            factor = np.maximum(value.T @ value[:, ref], 0.0) / power[ref]  # (3,)
+            root = factor ** (1.0 / max(float(brdf[ref, n][0]), lf.N_MIN))
+            brdf[:, cxy] = brdf[ref, cxy] * root[:, None]
+            brdf[:, cz] = brdf[ref, cz] * root[:, None]
+            brdf[:, n] = brdf[ref, n]
+    return out
+
+
 def max_albedo(params: np.ndarray) -> np.ndarray:
     """Largest directional albedo over channels and :data:`INCIDENT_COSINES`, shape ``(...)``."""
     return lf.directional_albedo(params, INCIDENT_COSINES).max(axis=(-1, -2))

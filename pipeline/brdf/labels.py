@@ -194,6 +194,34 @@ def pair_twins(params) -> np.ndarray:
     return twin_of
 
 
+def without_unseen_lobes(params) -> np.ndarray:
+    """The BRDFs, with every lobe switched off in those whose lobes peak below their diffuse.
+
+    :func:`label_terms` counts a sample as evidence of a lobe only where the lobe reaches the
+    diffuse term; a lobe that peaks below it can never be evidenced, so such a label is a
+    lobe-free one in all but name, and a compromise between a glossy and a matte material:
+    refitted on the never-lit texels of the glossy one and the matte one (indistinguishable by
+    their own samples), a weak lobe fits both a little better than either twin, and the Potts
+    term then keeps both in it. As a lobe-free label it is paired with the glossy label of its
+    colour (:func:`pair_twins`) and the texels that probed either lobe decide.
+
+    Parameters
+    ----------
+    params : (C, 3, P) float.
+
+    Returns
+    -------
+    (C, 3, P) float64.
+    """
+    out = np.array(params, dtype=np.float64)
+    diffuse, peak = pl.lobe_peaks(out)
+    weak = (peak > 0) & (peak < diffuse)
+    out[weak, :, 1::3] = 0.0
+    out[weak, :, 2::3] = 0.0
+    out[weak, :, 3::3] = 1.0
+    return out
+
+
 def neutralise_twins(unary, probed, twin_of, copy: bool = True) -> np.ndarray:
     """Equal data terms for twin candidates where a lumitexel's samples cannot tell them apart.
 
@@ -466,6 +494,8 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
         labels = labels.astype(np.int32)
         params = ft.refit_labels(offsets, u, v, r, params[used], labels, lobes, refit_size, refit_evals, seed=seed + 7,
                                  intensity_weight=intensity_weight, revive_dead_lobes=revive_dead_lobes)
+        if twins:
+            params = without_unseen_lobes(params)
         history.append({"labels": int(len(params)), "changed": changed, "potts": potts})
         if progress is not None:
             progress((round_index + 1) / rounds)

@@ -182,3 +182,17 @@ def test_label_terms_equal_one_pass_per_lobe_width_and_censoring():
     np.testing.assert_allclose(unary, expected, rtol=1e-6, atol=1e-12)
     assert np.array_equal(probed[:, 0], lb.lobe_probed(candidates[:1], data.offsets, data.u, data.v)[:, 0])
     assert not probed[:, 2].any()
+
+
+def test_without_unseen_lobes_switches_off_only_lobes_that_peak_below_the_diffuse():
+    weak = ENAMEL.copy()
+    weak[:, 1:] = [-0.5, 0.5, 4.0]  # peak 3 x 0.5^4 = 0.1875 against the diffuse's 0.19
+    params = np.stack([ENAMEL, weak, MATTE])  # MATTE's lobe: peak 3 x 0.01 against 0.19
+    out = lb.without_unseen_lobes(params)
+    assert np.array_equal(out[0], ENAMEL)
+    assert np.array_equal(out[1:, :, 0], params[1:, :, 0])  # the diffuse kept
+    assert np.all(lb.pl.lobe_peaks(out[1:])[1] == 0)
+    # no sample of any lumitexel probes such a lobe: that is why it may go
+    data, _ = _twins(seed=4)
+    assert not lb.lobe_probed(params[1:], data.offsets, data.u, data.v).any()
+    assert lb.lobe_probed(params[:1], data.offsets, data.u, data.v).any()

@@ -18,8 +18,8 @@ Steps (``MaterialFit.timings`` keys)
              lumitexels went down (so F-RMS <= P-RMS by construction)
     rms      1-RMS (one pass over all samples); C-, P- and F-RMS come out of the projection
              kernel (plain normal equations accumulated next to the weighted ones)
-    lobe_shapes  every lobe one shape in all colour channels (``shared_lobe_shape``,
-             :func:`plausibility.share_lobe_shapes`)
+    lobe_shapes  every cluster BRDF's lobes one shape in all colour channels where the samples
+             do not object (``shared_lobe_shape``, :func:`plausibility.share_lobe_shapes`)
     peaks    optional (``cap_peaks``): texels' lobe peaks held to what their cluster's samples saw
     energy   optional (``conserve_energy``): directional albedo <= 1 everywhere
     project_rejected  a surface projection rejected by its safeguard (the texture projection
@@ -198,10 +198,11 @@ class MaterialFitConfig:
     """Scale basis BRDFs and texel weights so that no directional albedo exceeds 1
     (:mod:`plausibility`). Off by default: why, in docs/stages.md."""
     shared_lobe_shape: bool = True
-    """Give every lobe of every cluster and basis BRDF one shape (``Cxy``, ``Cz``, ``N``) in all
-    colour channels, that of its strongest channel over the samples, each channel scaled by a
-    least-squares factor (:func:`plausibility.share_lobe_shapes`): a channel fitted to its
-    lobe's tail alone cannot grow a highlight of another colour than the samples show."""
+    """Give every lobe of every cluster BRDF one shape (``Cxy``, ``Cz``, ``N``) in all colour
+    channels, that of its strongest channel over the samples, each channel scaled by a
+    least-squares factor (:func:`plausibility.share_lobe_shapes`), unless a channel's own
+    lobes fit its samples better by ``lobe_margin``: a channel fitted to its lobe's tail alone
+    cannot grow a highlight of another colour than the samples show."""
     cap_peaks: bool = False
     """Hold every texel's BRDF peak (diffuse plus lobe peaks, summed over RGB) to twice the
     brightest ``f_r`` among its cluster's samples (:func:`plausibility.observed_peaks`): a lobe
@@ -450,7 +451,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
 
     if cfg.shared_lobe_shape and lobes:  # before the bases are built from them
         t = time.perf_counter()
-        params = _share_lobe_shapes(params, cluster, offsets, u, v, cfg)
+        params = _share_lobe_shapes(params, cluster, offsets, u, v, r, cfg)
         timings["lobe_shapes"] = time.perf_counter() - t
 
     mode = cfg.projection
@@ -482,10 +483,6 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     timings["rms"] = time.perf_counter() - t
     if fill is not None and len(fill[0]):  # unmeasured texels: the nearest measured one's BRDF
         weights[fill[0]] = weights[fill[1]]
-    if cfg.shared_lobe_shape and lobes:  # PFA refines every channel on its own
-        t = time.perf_counter()
-        basis = _share_lobe_shapes(basis, cluster, offsets, u, v, cfg)
-        timings["lobe_shapes"] += time.perf_counter() - t
     peak_capped = 0.0
     if cfg.cap_peaks and len(cluster):
         t = time.perf_counter()
@@ -520,27 +517,27 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         projected=[bool(x) for x in projected])
 
 
-def _share_lobe_shapes(brdfs, cluster, offsets, u, v, cfg: MaterialFitConfig) -> np.ndarray:
-    """:func:`plausibility.share_lobe_shapes` of every cluster's BRDFs on the sample directions
-    of its own lumitexels (up to ``refit_size``, highlight-biased): the directions its BRDFs
-    were fitted to. (On the directions of the whole object, a spike the cluster's samples never
+def _share_lobe_shapes(params, cluster, offsets, u, v, r, cfg: MaterialFitConfig) -> np.ndarray:
+    """:func:`plausibility.share_lobe_shapes` of every cluster's BRDF on the samples of its own
+    lumitexels (up to ``refit_size``, highlight-biased, as its refit), with ``lobe_margin``.
+    (Judged on the directions of the whole object instead, a spike the cluster's samples never
     saw outweighs the lobe they did: measured on merl_gourd, a blue spike then set the shape.)
 
     Parameters
     ----------
-    brdfs : (C, ..., 3, P) float, the cluster BRDFs (C, 3, P) or their bases (C, B, 3, P).
-    cluster : (L,) int.
+    params : (C, 3, P) float; cluster : (L,) int.
 
     Returns
     -------
-    (C, ..., 3, P) float64.
+    (C, 3, P) float64.
     """
-    out = np.array(brdfs, dtype=np.float64)
+    out = np.array(params, dtype=np.float64)
     for k in range(len(out)):  # a handful of clusters
         members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 401 + k,
                                        candidates=np.flatnonzero(cluster == k))
         rows = ft.sample_rows(offsets, members)
-        out[k] = pl.share_lobe_shapes(out[k], np.asarray(u[rows]), np.asarray(v[rows]))
+        out[k] = pl.share_lobe_shapes(out[k], np.asarray(u[rows]), np.asarray(v[rows]), np.asarray(r[rows]),
+                                      cfg.lobe_margin)
     return out
 
 

@@ -170,8 +170,8 @@ def cap_brdf_peaks(params, cap) -> np.ndarray:
     return p
 
 
-def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Every lobe of every BRDF with one shape in all colour channels, scaled per channel.
+def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.ndarray, margin: float = 0.05) -> np.ndarray:
+    """A BRDF's lobes with one shape in all colour channels, where its samples do not object.
 
     Lafortune lobes are fitted per channel (seed eq. 2), so a channel whose samples all lie in
     its lobe's tail can take any sharper, stronger lobe that matches them there: its highlight
@@ -180,40 +180,56 @@ def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.nd
     samples were a quarter of its red ones (a held-out render 67x too blue, relighting 38 on that
     shot). A lobe's width and direction are the material's roughness, the same in every channel;
     its colour is a factor. So each lobe takes the shape (``Cxy``, ``Cz``, ``N``) of the channel
-    where it is strongest over the samples, and every other channel takes that shape times the
-    least-squares factor of its own lobe on it (``k (C . x)^N = (k^(1/N) C . x)^N``: exact in
-    the model). The diffuse terms are kept; channels that already share a shape do not change.
+    where it is strongest over the samples, every channel times its least-squares factor on
+    what the samples leave to that lobe (``k (C . x)^N = (k^(1/N) C . x)^N``: exact in the
+    model; censored samples are left out of the factor). A channel keeps its own lobes where they fit its samples better by ``margin``
+    (relative squared error, the rule a second lobe follows): there the samples saw another
+    shape (the DiLiGenT ball's red channel fits a broad lobe where green and blue fit a
+    near-diffuse one in the same slot). The diffuse terms are kept.
 
     Parameters
     ----------
-    params : (..., 3, P) float BRDFs.
-    u, v : (S, 3) float light / view directions of the samples the BRDFs were fitted to.
+    params : (3, P) float BRDF.
+    u, v : (S, 3) float light / view directions of the samples it was fitted to; r : (S, 3) or
+        (S, 4) their ``f_r u_z`` (a fourth column flags censored samples: only a BRDF below
+        them errs).
+    margin : float.
 
     Returns
     -------
-    (..., 3, P) float64.
+    (3, P) float64.
     """
-    out = np.array(params, dtype=np.float64)
-    lobes = lf.lobe_count(out)
+    own = np.array(params, dtype=np.float64)
+    lobes = lf.lobe_count(own)
     if lobes == 0 or len(u) == 0:
-        return out
-    flat = out.reshape(-1, 3, out.shape[-1])
-    for brdf in flat:  # a handful of BRDFs per cluster
-        for k in range(lobes):
-            cxy, cz, n = (slice(1 + 3 * k + a, 2 + 3 * k + a) for a in range(3))
-            single = np.zeros((3, 4))
-            single[:, 1:] = brdf[:, 1 + 3 * k:4 + 3 * k]
-            value = lf.evaluate(single, u, v).astype(np.float64)  # (S, 3): the lobe alone
-            power = (value ** 2).sum(axis=0)
-            ref = int(np.argmax(power))
-            if not power[ref] > 0:
-                continue
-            factor = np.maximum(value.T @ value[:, ref], 0.0) / power[ref]  # (3,)
-            root = factor ** (1.0 / max(float(brdf[ref, n][0]), lf.N_MIN))
-            brdf[:, cxy] = brdf[ref, cxy] * root[:, None]
-            brdf[:, cz] = brdf[ref, cz] * root[:, None]
-            brdf[:, n] = brdf[ref, n]
-    return out
+        return own
+    r = np.asarray(r, dtype=np.float64)
+    clipped = r[:, 3:4] != 0 if r.shape[1] > 3 else np.zeros((len(r), 1), bool)
+    exact = ~clipped[:, 0]
+    shared = own.copy()
+    for k in range(lobes):
+        slot = slice(1 + 3 * k, 4 + 3 * k)
+        single = np.zeros((3, 4))
+        single[:, 1:] = own[:, slot]
+        value = lf.radiance(single, u[exact], v[exact]).astype(np.float64)  # (S', 3): the lobe alone
+        power = (value ** 2).sum(axis=0)
+        ref = int(np.argmax(power))
+        if not power[ref] > 0:
+            continue
+        rest = shared.copy()
+        rest[:, slot] = [0.0, 0.0, 1.0]  # what the other terms leave to this lobe, per channel
+        target = r[exact, :3] - lf.radiance(rest, u[exact], v[exact])
+        factor = np.maximum(target.T @ value[:, ref], 0.0) / power[ref]  # (3,) least squares
+        root = factor ** (1.0 / max(float(own[ref, slot][2]), lf.N_MIN))
+        shared[:, slot] = own[ref, slot] * np.column_stack([root, root, np.ones(3)])
+    errors = []
+    for p in (own, shared):
+        residual = lf.radiance(p, u, v) - r[:, :3]
+        residual = np.where(clipped, np.minimum(residual, 0.0), residual)  # a clipped sample: a lower bound
+        errors.append((residual ** 2).sum(axis=0))
+    keep_own = errors[0] < (1.0 - margin) * errors[1]  # (3,)
+    shared[keep_own] = own[keep_own]
+    return shared
 
 
 def max_albedo(params: np.ndarray) -> np.ndarray:

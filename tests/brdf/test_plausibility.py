@@ -147,3 +147,43 @@ def test_observed_peaks_and_capped_cluster_brdfs():
     diffuse, peak = pl.lobe_peaks(capped)
     assert diffuse[0] == pytest.approx(0.45) and diffuse[0] + peak[0] == pytest.approx(34.0)
     assert np.allclose(capped[..., 3], 311.0)  # the width is kept: only the height goes down
+
+
+def _hemisphere(count, seed=0):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(count, 3))
+    d[:, 2] = np.abs(d[:, 2])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_shared_lobe_shapes_keep_brdfs_whose_channels_share_a_shape_or_whose_samples_saw_another():
+    u, v = _hemisphere(4000, 1), _hemisphere(4000, 2)
+    colour = np.array([1.0, 0.6, 0.25])
+    lobe = np.column_stack([-1.01 * colour ** (1 / 60), 1.01 * colour ** (1 / 60), np.full(3, 60.0)])
+    params = np.column_stack([[0.1, 0.05, 0.02], lobe, np.tile([-0.7, 0.8, 4.0], (3, 1))])  # two lobes
+    r = lf.radiance(params, u, v)
+    assert np.allclose(pl.share_lobe_shapes(params, u, v, r), params, rtol=1e-12, atol=1e-12)
+    other = params.copy()
+    other[2, 1:4] = [-0.9, 0.9, 3.0]  # blue's first lobe broad, and its samples show it
+    assert np.array_equal(pl.share_lobe_shapes(other, u, v, lf.radiance(other, u, v)), other)
+
+
+def test_shared_lobe_shapes_give_a_tail_fitted_channel_the_shape_and_colour_its_samples_saw():
+    # the samples: one lobe shape in every channel, blue a quarter of red
+    truth = np.array([[0.02, -1.0, 1.0005, 300.0], [0.015, -1.0, 1.0005, 300.0], [0.01, -1.0, 1.0005, 300.0]])
+    truth[1:, 1:3] *= np.array([[0.6], [0.25]]) ** (1 / 300)
+    u, v = _hemisphere(20000, 3), _hemisphere(20000, 4)
+    mirror_z = (u + v)[:, 2] / np.linalg.norm(u + v, axis=1)
+    away = mirror_z < np.cos(np.radians(10.0))  # no sample near the normal's mirror geometry
+    u, v = u[away], v[away]
+    r = lf.radiance(truth, u, v)
+    # the fit: blue took the spike measured on merl_gourd (N 10 000, Cz > 1), whose peak near
+    # normal incidence dwarfs red's, while at the samples it is ~0
+    params = truth.copy()
+    params[2, 1:] = [-0.9823, 1.00085, 1e4]
+    peak = lambda p: np.exp(p[:, 3] * np.log(lf.lobe_base(p)[:, 0]))
+    assert peak(params)[2] > 50 * peak(params)[0]
+    shared = pl.share_lobe_shapes(params, u, v, r)
+    assert np.array_equal(shared[:2], params[:2])  # red and green kept
+    assert np.allclose(shared[2], truth[2], rtol=1e-6)  # blue: red's shape at the samples' colour
+    assert peak(shared)[2] == pytest.approx(0.25 * peak(shared)[0], rel=1e-5)

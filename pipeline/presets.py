@@ -27,7 +27,8 @@ PRESETS: dict[str, Preset] = {
         "plain NNLS, PFA, splitting by training error, saturated samples rejected, no coherent labels",
         {"lumitexels": {"keep_saturated": False},
          "fit": {"projection": "texture", "projection_radius": 0, "projection_ridge": 0.0,
-                 "cluster_folds": 0, "coherent_labels": False, "revive_dead_lobes": False, "lobes": 1}}),
+                 "cluster_folds": 0, "coherent_labels": False, "revive_dead_lobes": False, "lobes": 1,
+                 "shared_lobe_shape": False}}),
     "sparse": Preset(
         "a few samples per texel (~5-20 views, a point light each): the surface projection, "
         "lobes pooled over the surface (what the defaults choose below 16 samples per texel)",

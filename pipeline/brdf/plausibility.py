@@ -181,18 +181,18 @@ def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.nd
     shot). A lobe's width and direction are the material's roughness, the same in every channel;
     its colour is a factor. So each lobe takes the shape (``Cxy``, ``Cz``, ``N``) of the channel
     where it is strongest over the samples, every channel times its least-squares factor on
-    what the samples leave to that lobe (``k (C . x)^N = (k^(1/N) C . x)^N``: exact in the
-    model; censored samples are left out of the factor). A channel keeps its own lobes where they fit its samples better by ``margin``
-    (relative squared error, the rule a second lobe follows): there the samples saw another
-    shape (the DiLiGenT ball's red channel fits a broad lobe where green and blue fit a
-    near-diffuse one in the same slot). The diffuse terms are kept.
+    what the samples leave to that lobe (:func:`_one_shape_per_lobe`). A channel keeps its own
+    lobes where they fit its samples better by ``margin`` (relative squared error, the rule a
+    second lobe follows): there the samples saw another shape (the DiLiGenT ball's red channel
+    fits a broad lobe where green and blue fit a near-diffuse one in the same slot). The
+    diffuse terms are kept.
 
     Parameters
     ----------
     params : (3, P) float BRDF.
     u, v : (S, 3) float light / view directions of the samples it was fitted to; r : (S, 3) or
         (S, 4) their ``f_r u_z`` (a fourth column flags censored samples: only a BRDF below
-        them errs).
+        them errs, and they are left out of the factors).
     margin : float.
 
     Returns
@@ -200,28 +200,12 @@ def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.nd
     (3, P) float64.
     """
     own = np.array(params, dtype=np.float64)
-    lobes = lf.lobe_count(own)
-    if lobes == 0 or len(u) == 0:
+    if lf.lobe_count(own) == 0 or len(u) == 0:
         return own
     r = np.asarray(r, dtype=np.float64)
     clipped = r[:, 3:4] != 0 if r.shape[1] > 3 else np.zeros((len(r), 1), bool)
     exact = ~clipped[:, 0]
-    shared = own.copy()
-    for k in range(lobes):
-        slot = slice(1 + 3 * k, 4 + 3 * k)
-        single = np.zeros((3, 4))
-        single[:, 1:] = own[:, slot]
-        value = lf.radiance(single, u[exact], v[exact]).astype(np.float64)  # (S', 3): the lobe alone
-        power = (value ** 2).sum(axis=0)
-        ref = int(np.argmax(power))
-        if not power[ref] > 0:
-            continue
-        rest = shared.copy()
-        rest[:, slot] = [0.0, 0.0, 1.0]  # what the other terms leave to this lobe, per channel
-        target = r[exact, :3] - lf.radiance(rest, u[exact], v[exact])
-        factor = np.maximum(target.T @ value[:, ref], 0.0) / power[ref]  # (3,) least squares
-        root = factor ** (1.0 / max(float(own[ref, slot][2]), lf.N_MIN))
-        shared[:, slot] = own[ref, slot] * np.column_stack([root, root, np.ones(3)])
+    shared = _one_shape_per_lobe(own, u[exact], v[exact], r[exact, :3])
     errors = []
     for p in (own, shared):
         residual = lf.radiance(p, u, v) - r[:, :3]
@@ -229,6 +213,29 @@ def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.nd
         errors.append((residual ** 2).sum(axis=0))
     keep_own = errors[0] < (1.0 - margin) * errors[1]  # (3,)
     shared[keep_own] = own[keep_own]
+    return shared
+
+
+def _one_shape_per_lobe(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(3, P) float64: every lobe in the shape of its strongest channel over the samples ``u, v``
+    (S, 3), each channel scaled by the least-squares factor ``k`` of what the samples ``r`` (S, 3)
+    leave to that lobe, exact in the model: ``k (C . x)^N = (k^(1/N) C . x)^N``."""
+    shared = params.copy()
+    for k in range(lf.lobe_count(params)):
+        slot = slice(1 + 3 * k, 4 + 3 * k)
+        alone = np.zeros((3, 4))
+        alone[:, 1:] = params[:, slot]
+        value = lf.radiance(alone, u, v).astype(np.float64)  # (S, 3)
+        power = (value ** 2).sum(axis=0)
+        ref = int(np.argmax(power))
+        if not power[ref] > 0:
+            continue
+        rest = shared.copy()
+        rest[:, slot] = [0.0, 0.0, 1.0]  # the lobe off: what the other terms leave to it
+        target = r - lf.radiance(rest, u, v)
+        factor = np.maximum(target.T @ value[:, ref], 0.0) / power[ref]  # (3,)
+        root = factor ** (1.0 / max(float(params[ref, slot][2]), lf.N_MIN))
+        shared[:, slot] = params[ref, slot] * np.column_stack([root, root, np.ones(3)])
     return shared
 
 

@@ -162,13 +162,17 @@ def lobe_probed(params, offsets, u, v) -> np.ndarray:
 
 
 def pair_twins(params) -> np.ndarray:
-    """For every lobe-free candidate, the lobed candidate of the same diffuse colour, or -1.
+    """Which lobe-free candidates are twins of which lobed ones: the same diffuse colour.
 
     "The same" is what :func:`data_terms` already treats as one material: every channel of
-    ``rho_d`` within the range of :data:`DIFFUSE_RANGE` (+-41 %); among several, the nearest
-    (L1 in log ``rho_d``). Re-paired after every refit: a twin whose glossy candidate fell out
-    of use is judged against the glossy one of its colour that remains, not left to win every
-    texel that carries no evidence.
+    ``rho_d`` within the range of :data:`DIFFUSE_RANGE` (+-41 %). Every such lobed candidate,
+    not only the nearest: a texel that probed none of their lobes cannot tell any of them from
+    the twin, and a glossy label left out would win such texels by the small differences of
+    its refitted diffuse (measured on the gourd at half density with |M| = 4: the red matte's
+    twin paired with a small enamel label of 3 k texels, the main enamel label took 31 k
+    never-lit matte texels, matte purity 0.000). Re-paired after every refit: a twin whose
+    glossy candidate fell out of use is judged against the glossy ones of its colour that
+    remain.
 
     Parameters
     ----------
@@ -176,22 +180,22 @@ def pair_twins(params) -> np.ndarray:
 
     Returns
     -------
-    (C,) int64.
+    (C, C) bool, ``[twin, glossy]``.
     """
     params = np.asarray(params, dtype=np.float64)
     _, peak = pl.lobe_peaks(params)
     log_rho = np.log(np.maximum(params[:, :, 0], 1e-6))  # (C, 3)
-    spread = np.log(DIFFUSE_RANGE[1])
-    twin_of = np.full(len(params), -1, np.int64)
-    lobed = np.flatnonzero(peak > 0)
-    if len(lobed) == 0:
-        return twin_of
-    for j in np.flatnonzero(peak == 0):  # a handful of labels
-        gap = np.abs(log_rho[lobed] - log_rho[j])  # (n_lobed, 3)
-        close = np.all(gap <= spread + 1e-9, axis=1)
-        if close.any():
-            twin_of[j] = lobed[close][np.argmin(gap[close].sum(axis=1))]
-    return twin_of
+    gap = np.abs(log_rho[:, None, :] - log_rho[None, :, :]).max(axis=-1)  # (C, C)
+    return (gap <= np.log(DIFFUSE_RANGE[1]) + 1e-9) & (peak == 0)[:, None] & (peak > 0)[None, :]
+
+
+def twin_matrix(twin_of) -> np.ndarray:
+    """(C, C) bool ``[twin, glossy]`` from ``twin_of`` (C,) int: each candidate's glossy twin or -1."""
+    twin_of = np.asarray(twin_of, np.int64)
+    out = np.zeros((len(twin_of), len(twin_of)), bool)
+    has = np.flatnonzero(twin_of >= 0)
+    out[has, twin_of[has]] = True
+    return out
 
 
 def without_unseen_lobes(params) -> np.ndarray:
@@ -222,31 +226,36 @@ def without_unseen_lobes(params) -> np.ndarray:
     return out
 
 
-def neutralise_twins(unary, probed, twin_of, copy: bool = True) -> np.ndarray:
+def neutralise_twins(unary, probed, twins, copy: bool = True) -> np.ndarray:
     """Equal data terms for twin candidates where a lumitexel's samples cannot tell them apart.
 
     Parameters
     ----------
     unary : (L, C) float data terms; probed : (L, C) bool from :func:`lobe_probed`.
-    twin_of : (C,) int, for each candidate the index of the glossy candidate it is the lobe-free
-        twin of, or -1.
-
+    twins : (C, C) bool ``[twin, glossy]`` (:func:`pair_twins`), or (C,) int: for each
+        candidate the glossy candidate it is the lobe-free twin of, or -1.
     copy : bool, False to change a float64 ``unary`` in place (a copy of a 7.5 M x 18 table is a
         gigabyte).
 
     Returns
     -------
-    (L, C) float64, with ``D_i(twin) = D_i(glossy) = min of the two`` wherever lumitexel ``i``
-    has no sample in the glossy candidate's lobe.
+    (L, C) float64: for every twin and the glossy candidates ``G`` it is paired with, wherever
+    lumitexel ``i`` has no sample in the lobe of ``g`` in ``G``, ``D_i(g)`` and ``D_i(twin)``
+    become the least of ``D_i(twin)`` and the ``D_i(g')`` of every ``g'`` it has none in.
     """
     out = np.array(unary, dtype=np.float64) if copy else np.asarray(unary, dtype=np.float64)
-    for twin, glossy in enumerate(np.asarray(twin_of)):
-        if glossy < 0:
-            continue
-        blind = ~probed[:, glossy]
-        least = np.minimum(out[blind, twin], out[blind, glossy])
-        out[blind, twin] = least
-        out[blind, glossy] = least
+    twins = np.asarray(twins)
+    twins = twin_matrix(twins) if twins.ndim == 1 else twins
+    for twin in np.flatnonzero(twins.any(axis=1)):  # a handful of labels
+        glossy = np.flatnonzero(twins[twin])
+        least = out[:, twin].copy()
+        for g in glossy:
+            blind = ~probed[:, g]
+            least[blind] = np.minimum(least[blind], out[blind, g])
+        for g in glossy:
+            blind = ~probed[:, g]
+            out[blind, g] = least[blind]
+        out[:, twin] = least
     return out
 
 
@@ -476,12 +485,11 @@ def coherent_labels(params, offsets, u, v, r, position, smoothness: float = 1.0,
 
     def unary_terms(round_index, sel=None):
         """Data terms of the lumitexels ``sel`` (None: all), twins neutralised."""
-        nonlocal twin_of
         unary, probed = label_terms(params, offsets, u, v, r, intensity_weight, sel=sel)
         if twins:
-            twin_of = np.asarray(twin_of, np.int64) if round_index == 0 else pair_twins(params)
-        if twins and np.any(twin_of >= 0):
-            unary = neutralise_twins(unary, probed, twin_of, copy=False)
+            pairs = twin_matrix(twin_of) if round_index == 0 else pair_twins(params)
+            if pairs.any():
+                unary = neutralise_twins(unary, probed, pairs, copy=False)
         return unary
 
     for round_index in range(rounds):

@@ -86,6 +86,29 @@ def test_neutralise_twins_equalises_only_where_the_lobe_was_not_probed():
     assert np.array_equal(unary, [[1.0, 2.0], [5.0, 3.0], [4.0, 9.0]])  # a copy
 
 
+def test_pair_twins_pairs_a_lobe_free_label_with_every_glossy_label_of_its_colour():
+    darker = ENAMEL.copy()
+    darker[:, 0] *= 1.3  # within +-41 %: the same colour
+    other = ENAMEL.copy()
+    other[:, 0] = [0.02, 0.1, 0.1]  # teal
+    twin = ENAMEL.copy()
+    twin[:, 1:] = [0.0, 0.0, 1.0]
+    pairs = lb.pair_twins(np.stack([ENAMEL, darker, other, twin]))
+    assert pairs.shape == (4, 4) and np.array_equal(np.argwhere(pairs), [[3, 0], [3, 1]])
+    assert np.array_equal(np.argwhere(lb.twin_matrix(np.array([-1, -1, -1, 1]))), [[3, 1]])
+
+
+def test_neutralise_twins_equalises_a_group_where_no_lobe_of_it_was_probed():
+    unary = np.array([[3.0, 1.0, 2.0], [3.0, 1.0, 2.0], [3.0, 1.0, 2.0]])  # glossy 0, 1; twin 2
+    probed = np.array([[False, False, False], [False, True, False], [True, True, False]])
+    pairs = np.zeros((3, 3), bool)
+    pairs[2, [0, 1]] = True
+    out = lb.neutralise_twins(unary, probed, pairs)
+    assert np.array_equal(out, [[1.0, 1.0, 1.0],  # blind to both: all three equal
+                                [2.0, 1.0, 2.0],  # probed glossy 1: only glossy 0 and the twin
+                                [3.0, 1.0, 2.0]])  # probed both: unchanged
+
+
 def test_coherent_labels_keep_a_glossy_region_without_highlights_glossy():
     """A glossy patch whose texels rarely see the highlight, offered with its lobe-free twin:
     the texels that did see it decide for the rest (without the twin link, the twin's slightly

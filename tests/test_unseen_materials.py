@@ -25,8 +25,9 @@ pytestmark = pytest.mark.e2e
 DENSITY = 0.5
 
 
-def _run(capture, out):
-    asset = pipeline.reconstruct(capture / "capture.json", out / "assets", lumitexels={"density": DENSITY})
+def _run(capture, out, **fit):
+    asset = pipeline.reconstruct(capture / "capture.json", out / "assets", lumitexels={"density": DENSITY},
+                                 fit=fit)
     assert main(["-q", "evaluate", str(asset), str(capture / "heldout.json"), "-o", str(out / "eval")]) == 0
     result = json.loads((out / "eval" / "evaluate.json").read_text())
     purity = material_purity(asset.parent, capture / "truth.npz")
@@ -40,6 +41,11 @@ def _run(capture, out):
 @pytest.fixture(scope="module")
 def gourd_run(gourd_dir, tmp_path_factory):
     return _run(gourd_dir, tmp_path_factory.mktemp("gourd"))
+
+
+@pytest.fixture(scope="module")
+def gourd_true_run(gourd_dir, tmp_path_factory):
+    return _run(gourd_dir, tmp_path_factory.mktemp("gourd_true"), materials=4)
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +64,16 @@ def test_gourd_twins_keep_their_materials(gourd_run):
     fifth of it still lands in the enamel's label (README, "Accuracy across captures")."""
     _, purity = gourd_run
     for material, bound in {"red enamel": 0.95, "red matte": 0.75, "silver": 0.95, "teal satin": 0.95}.items():
+        assert purity[material] >= bound, (material, purity)
+
+
+def test_gourd_twins_keep_their_materials_with_the_true_material_count(gourd_true_run):
+    """``fit.materials`` 4: the first refit of the labels made one label of the enamel's
+    never-lit texels and the matte (a weak lobe fits both), and the matte scored 0.000 (at this
+    density and at full density); that label is made lobe-free now
+    (``labels.without_unseen_lobes``). Measured at this density (2026-12-24): XXX."""
+    _, purity = gourd_true_run
+    for material, bound in {"red enamel": 0.95, "red matte": 0.7, "silver": 0.95, "teal satin": 0.95}.items():
         assert purity[material] >= bound, (material, purity)
 
 

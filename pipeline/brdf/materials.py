@@ -18,8 +18,9 @@ Steps (``MaterialFit.timings`` keys)
              lumitexels went down (so F-RMS <= P-RMS by construction)
     rms      1-RMS (one pass over all samples); C-, P- and F-RMS come out of the projection
              kernel (plain normal equations accumulated next to the weighted ones)
-    lobe_shapes  every cluster BRDF's lobes one shape in all colour channels where the samples
-             do not object (``shared_lobe_shape``, :func:`plausibility.share_lobe_shapes`)
+    lobe_shapes  a colour channel's lobes in the shape the other channels share where its
+             highlight was far brighter and its samples do not object (``shared_lobe_shape``,
+             :func:`plausibility.share_lobe_shapes`)
     peaks    optional (``cap_peaks``): texels' lobe peaks held to what their cluster's samples saw
     energy   optional (``conserve_energy``): directional albedo <= 1 everywhere
     project_rejected  a surface projection rejected by its safeguard (the texture projection
@@ -198,11 +199,12 @@ class MaterialFitConfig:
     """Scale basis BRDFs and texel weights so that no directional albedo exceeds 1
     (:mod:`plausibility`). Off by default: why, in docs/stages.md."""
     shared_lobe_shape: bool = True
-    """Give every lobe of every cluster BRDF one shape (``Cxy``, ``Cz``, ``N``) in all colour
-    channels, that of its strongest channel over the samples, each channel scaled by a
-    least-squares factor (:func:`plausibility.share_lobe_shapes`), unless a channel's own
-    lobes fit its samples better by ``lobe_margin``: a channel fitted to its lobe's tail alone
-    cannot grow a highlight of another colour than the samples show."""
+    """A colour channel of a cluster BRDF whose highlight is more than twice as bright as one
+    lobe shape shared by all channels makes it takes that shape (``Cxy``, ``Cz``, ``N`` of the
+    channel where the lobe is strongest over the samples, scaled by a least-squares factor),
+    unless its own lobes fit its samples better by ``lobe_margin``
+    (:func:`plausibility.share_lobe_shapes`): a channel fitted to its lobe's tail alone cannot
+    grow a highlight of another colour than the samples show."""
     cap_peaks: bool = False
     """Hold every texel's BRDF peak (diffuse plus lobe peaks, summed over RGB) to twice the
     brightest ``f_r`` among its cluster's samples (:func:`plausibility.observed_peaks`): a lobe

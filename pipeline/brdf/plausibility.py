@@ -76,11 +76,7 @@ def lobe_peaks(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     diffuse = np.maximum(p[..., 0], 0.0).sum(axis=-1)
     if lf.lobe_count(p) == 0:
         return diffuse, np.zeros_like(diffuse)
-    base, n = lf.lobe_base(p), p[..., 3::3]
-    alive = (base > 0) & (n > 0)
-    with np.errstate(divide="ignore"):
-        log_peak = np.where(alive, n * np.log(np.where(alive, base, 1.0)), -np.inf)
-    return diffuse, np.exp(np.minimum(log_peak, 700.0)).sum(axis=(-1, -2))
+    return diffuse, _channel_peaks(p).sum(axis=-1)
 
 
 #: How far above its brightest sample a cluster's peak is supported: a lobe seen anywhere
@@ -179,13 +175,16 @@ def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.nd
     a brass label whose blue lobe reached N 10 000 with a peak 66x its red one, while its blue
     samples were a quarter of its red ones (a held-out render 67x too blue, relighting 38 on that
     shot). A lobe's width and direction are the material's roughness, the same in every channel;
-    its colour is a factor. So each lobe takes the shape (``Cxy``, ``Cz``, ``N``) of the channel
-    where it is strongest over the samples, every channel times its least-squares factor on
-    what the samples leave to that lobe (:func:`_one_shape_per_lobe`). A channel keeps its own
-    lobes where they fit its samples better by ``margin`` (relative squared error, the rule a
-    second lobe follows): there the samples saw another shape (the DiLiGenT ball's red channel
-    fits a broad lobe where green and blue fit a near-diffuse one in the same slot). The
-    diffuse terms are kept.
+    its colour is a factor. So a channel whose highlight is more than :data:`PEAK_SUPPORT` times
+    brighter than one shared shape makes it (summed lobe peaks; each lobe in the shape of the
+    channel where it is strongest over the samples, times the least-squares factor of the
+    channel's own lobe on that shape there: :func:`_one_shape_per_lobe`) takes the shared
+    lobes, unless its own fit its samples better by ``margin`` (relative squared error, clipped
+    samples one-sided; the rule a second lobe follows). Channels within that factor keep their
+    fit: sharing every channel changed nothing but the fit elsewhere (merl_gourd at half density
+    0.666 -> 0.671), and where the samples saw another shape (the DiLiGenT ball's red channel
+    fits a broad lobe where green and blue fit a near-diffuse one in the same slot) the margin
+    keeps it (forced, the ball went 0.065 -> 0.075). The diffuse terms are kept.
 
     Parameters
     ----------
@@ -205,21 +204,35 @@ def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.nd
     r = np.asarray(r, dtype=np.float64)
     clipped = r[:, 3:4] != 0 if r.shape[1] > 3 else np.zeros((len(r), 1), bool)
     exact = ~clipped[:, 0]
-    shared = _one_shape_per_lobe(own, u[exact], v[exact], r[exact, :3])
+    shared = _one_shape_per_lobe(own, u[exact], v[exact])
     errors = []
     for p in (own, shared):
         residual = lf.radiance(p, u, v) - r[:, :3]
         residual = np.where(clipped, np.minimum(residual, 0.0), residual)  # a clipped sample: a lower bound
         errors.append((residual ** 2).sum(axis=0))
-    keep_own = errors[0] < (1.0 - margin) * errors[1]  # (3,)
+    # only a highlight brighter than its shared shape allows (PEAK_SUPPORT: what a sample inside
+    # its half maximum supports) is reshaped; a channel within that keeps its own fit
+    brighter = _channel_peaks(own) > PEAK_SUPPORT * _channel_peaks(shared)  # (3,)
+    keep_own = (errors[0] < (1.0 - margin) * errors[1]) | ~brighter
     shared[keep_own] = own[keep_own]
     return shared
 
 
-def _one_shape_per_lobe(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.ndarray) -> np.ndarray:
+def _channel_peaks(params: np.ndarray) -> np.ndarray:
+    """(..., 3) float64: each channel's summed lobe peaks ``sum_k base^N`` (see :func:`lobe_peaks`)."""
+    base, n = lf.lobe_base(params), np.asarray(params, np.float64)[..., 3::3]
+    alive = (base > 0) & (n > 0)
+    with np.errstate(divide="ignore"):
+        log_peak = np.where(alive, n * np.log(np.where(alive, base, 1.0)), -np.inf)
+    return np.exp(np.minimum(log_peak, 700.0)).sum(axis=-1)
+
+
+def _one_shape_per_lobe(params: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(3, P) float64: every lobe in the shape of its strongest channel over the samples ``u, v``
-    (S, 3), each channel scaled by the least-squares factor ``k`` of what the samples ``r`` (S, 3)
-    leave to that lobe, exact in the model: ``k (C . x)^N = (k^(1/N) C . x)^N``."""
+    (S, 3), each channel scaled by the least-squares factor ``k`` of its own lobe there on that
+    shape, exact in the model: ``k (C . x)^N = (k^(1/N) C . x)^N``. (Not the factor of what the
+    samples leave to the lobe: a spike that no sample constrains takes its colour from the few
+    samples at its foot, and on merl_gourd at half density a white phenolic spike turned blue.)"""
     shared = params.copy()
     for k in range(lf.lobe_count(params)):
         slot = slice(1 + 3 * k, 4 + 3 * k)
@@ -230,10 +243,7 @@ def _one_shape_per_lobe(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.
         ref = int(np.argmax(power))
         if not power[ref] > 0:
             continue
-        rest = shared.copy()
-        rest[:, slot] = [0.0, 0.0, 1.0]  # the lobe off: what the other terms leave to it
-        target = r - lf.radiance(rest, u, v)
-        factor = np.maximum(target.T @ value[:, ref], 0.0) / power[ref]  # (3,)
+        factor = np.maximum(value.T @ value[:, ref], 0.0) / power[ref]  # (3,)
         root = factor ** (1.0 / max(float(params[ref, slot][2]), lf.N_MIN))
         shared[:, slot] = params[ref, slot] * np.column_stack([root, root, np.ones(3)])
     return shared

@@ -168,7 +168,7 @@ def test_shared_lobe_shapes_keep_brdfs_whose_channels_share_a_shape_or_whose_sam
     assert np.array_equal(pl.share_lobe_shapes(other, u, v, lf.radiance(other, u, v)), other)
 
 
-def test_shared_lobe_shapes_give_a_tail_fitted_channel_the_shape_and_colour_its_samples_saw():
+def test_shared_lobe_shapes_take_a_spike_no_sample_saw_out_of_a_channel():
     # the samples: one lobe shape in every channel, blue a quarter of red
     truth = np.array([[0.02, -1.0, 1.0005, 300.0], [0.015, -1.0, 1.0005, 300.0], [0.01, -1.0, 1.0005, 300.0]])
     truth[1:, 1:3] *= np.array([[0.6], [0.25]]) ** (1 / 300)
@@ -185,5 +185,13 @@ def test_shared_lobe_shapes_give_a_tail_fitted_channel_the_shape_and_colour_its_
     assert peak(params)[2] > 50 * peak(params)[0]
     shared = pl.share_lobe_shapes(params, u, v, r)
     assert np.array_equal(shared[:2], params[:2])  # red and green kept
-    assert np.allclose(shared[2], truth[2], rtol=1e-6)  # blue: red's shape at the samples' colour
-    assert peak(shared)[2] == pytest.approx(0.25 * peak(shared)[0], rel=1e-5)
+    assert shared[2, 3] == 300.0 and shared[2, 0] == params[2, 0]  # red's width, blue's diffuse
+    assert peak(shared)[2] < 1e-3 * peak(shared)[0]  # nothing left of the spike
+    error = lambda p: ((lf.radiance(p, u, v) - r)[:, 2] ** 2).sum()
+    assert error(shared) <= error(params)  # and the samples agree
+    # a spike a clipped sample needs (a highlight at the mirror that saturated the pixel) stays
+    near = np.array([[np.sin(0.005), 0.0, np.cos(0.005)]])
+    u2, v2 = np.concatenate([u, near]), np.concatenate([v, near * [-1.0, 1.0, 1.0]])
+    at_spike = 0.9 * lf.radiance(params, near, near * [-1.0, 1.0, 1.0])
+    clipped = np.column_stack([np.concatenate([r, at_spike]), np.arange(len(u2)) == len(u)])
+    assert np.array_equal(pl.share_lobe_shapes(params, u2, v2, clipped), params)

@@ -67,7 +67,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import fitting as ft
-from . import lafortune as lf
 
 
 @dataclass

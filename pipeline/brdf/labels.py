@@ -206,8 +206,8 @@ def without_unseen_lobes(params) -> np.ndarray:
     lobe-free one in all but name, and a compromise between a glossy and a matte material:
     refitted on the never-lit texels of the glossy one and the matte one (indistinguishable by
     their own samples), a weak lobe fits both a little better than either twin, and the Potts
-    term then keeps both in it. As a lobe-free label it is paired with the glossy label of its
-    colour (:func:`pair_twins`) and the texels that probed either lobe decide.
+    term then keeps both in it. As a lobe-free label it is paired with the glossy labels of its
+    colour (:func:`pair_twins`) and the texels that probed a lobe decide.
 
     Parameters
     ----------

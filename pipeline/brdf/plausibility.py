@@ -191,7 +191,7 @@ def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.nd
     params : (3, P) float BRDF.
     u, v : (S, 3) float light / view directions of the samples it was fitted to; r : (S, 3) or
         (S, 4) their ``f_r u_z`` (a fourth column flags censored samples: only a BRDF below
-        them errs, and they are left out of the factors).
+        them errs, and the shared shape is found without them).
     margin : float.
 
     Returns

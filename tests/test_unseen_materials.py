@@ -1,12 +1,12 @@
 """Materials on captures no default was tuned on (issue 13): the shared gourd (same-coloured
 twins that differ only in gloss) and merl_gourd (measured BRDFs no Lafortune lobe fits), run
-end to end at reduced texture density with the defaults (automatic |M|).
+end to end at reduced texture density with the defaults (automatic |M|), and the gourd with its
+true |M| (4).
 
 Asserted here: every true material keeps its own clusters (purity, from ``truth.npz``) and no
 held-out render shows light its photograph does not (both brightness ratios). The relighting
 errors are printed (``-s``); the figures at full density belong to
-``benchmarks/bench_accuracy.py`` (where merl_gourd still merges its phenolic into the fabric and
-one shot's p99.9 ratio is 1.92).
+``benchmarks/bench_accuracy.py`` and the README's table.
 """
 from __future__ import annotations
 
@@ -71,10 +71,16 @@ def test_gourd_twins_keep_their_materials_with_the_true_material_count(gourd_tru
     """``fit.materials`` 4: the first refit of the labels made one label of the enamel's
     never-lit texels and the matte (a weak lobe fits both), and the matte scored 0.000 (at this
     density and at full density); that label is made lobe-free now
-    (``labels.without_unseen_lobes``). Measured at this density (2026-12-24): XXX."""
-    _, purity = gourd_true_run
+    (``labels.without_unseen_lobes``), and the matte's twin is neutralised against every glossy
+    label of its colour (``labels.pair_twins``; with the nearest one alone the labels were
+    rejected by the held-out shots at this density). Measured at this density (2026-12-24):
+    enamel 0.996, matte 0.791, silver 0.993, satin 0.996; relighting 0.532, p99.9 x1.33 (before:
+    matte 0.000, 2.207, p99.9 x11.25)."""
+    result, purity = gourd_true_run
     for material, bound in {"red enamel": 0.95, "red matte": 0.7, "silver": 0.95, "teal satin": 0.95}.items():
         assert purity[material] >= bound, (material, purity)
+    assert result["worst_brightness_ratio_max"] <= BRIGHTNESS_BOUND
+    assert result["worst_brightness_ratio_p999"] <= BRIGHTNESS_BOUND
 
 
 def test_gourd_shows_no_light_its_photographs_do_not(gourd_run):

@@ -790,7 +790,9 @@ def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg
     weights, sse = project_all(basis)
     projected = np.ones(params.shape[0], bool)
     if split is not None:
-        projected = _projection_pays(basis, cluster, project_all(basis, split[0])[0], split[1], cfg)
+        kept_weights = project_all(basis, split[0])[0]
+        held_projected = _heldout_errors(basis, cluster, kept_weights, split[1], cfg)
+        projected = _projection_pays(basis, cluster, held_projected, split[1], cfg)
         own = ~projected[cluster]
         weights[own] = 0.0
         weights[own, 0] = 1.0
@@ -818,6 +820,13 @@ def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg
         n_c = params.shape[0]
         better = projected & (np.bincount(cluster, sse_new, minlength=n_c)
                               < np.bincount(cluster, sse_proj, minlength=n_c))
+        if split is not None and better.any():
+            # the refined bases must predict the held-out shots too: PFA refits every channel
+            # of every basis BRDF to the training samples, and a refined basis whose blends
+            # peak where no sample looked passes the training error (measured on merl_gourd:
+            # marble texels' blends at 5x their cluster's peak, relighting 0.50 -> 4.60 on a shot)
+            held_refined = _heldout_errors(new_basis, cluster, project_all(new_basis, split[0])[0], split[1], cfg)
+            better &= held_refined < held_projected
         take = better[cluster]
         basis[better] = new_basis[better]
         weights[take] = new_weights[take]
@@ -826,21 +835,25 @@ def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg
     return basis, nbasis, weights, rms_clusters, rms_proj, rms_pfa, projected
 
 
-def _projection_pays(basis, cluster, kept_weights, held, cfg: MaterialFitConfig) -> np.ndarray:
+def _heldout_errors(basis, cluster, kept_weights, held, cfg: MaterialFitConfig) -> np.ndarray:
+    """(C,) float: each cluster's held-out error (seed eq. 1) under ``basis`` with weights
+    projected from the kept shots only."""
+    sse = ft.assigned_sse(basis, kept_weights, cluster, *held, None, cfg.intensity_weight)
+    return np.bincount(cluster, sse, minlength=basis.shape[0])
+
+
+def _projection_pays(basis, cluster, held_projected, held, cfg: MaterialFitConfig) -> np.ndarray:
     """(C,) bool: clusters whose projection predicts held-out shots better than their own BRDF.
 
-    The weights are projected from the kept shots only and judged on the held-out ones (seed
-    eq. 1 error), against weight 1 on the cluster's BRDF (basis slot 0), which was fitted to
-    every shot (a few parameters over a cluster's many samples: no advantage worth the name).
-    The projection must win by ``validation_margin`` (relative), the rule of automatic |M|: a
-    blend of bases is the more complex model. Measured on merl_gourd at half density (measured
-    BRDFs no Lafortune blend fits away from its samples): relighting 0.98 with every cluster
-    projected against 0.68 with the cluster BRDFs alone, p99.9 brightness 1.74x the
-    photograph's against 1.53x.
+    ``held_projected`` (C,) is the held-out error of the weights projected from the kept shots
+    only (:func:`_heldout_errors`), against weight 1 on the cluster's BRDF (basis slot 0),
+    which was fitted to every shot (a few parameters over a cluster's many samples: no
+    advantage worth the name). The projection must win by ``validation_margin`` (relative),
+    the rule of automatic |M|: a blend of bases is the more complex model. Measured on
+    merl_gourd at half density (measured BRDFs no Lafortune blend fits away from its samples):
+    relighting 0.98 with every cluster projected against 0.68 with the cluster BRDFs alone,
+    p99.9 brightness 1.74x the photograph's against 1.53x.
     """
-    own = np.zeros_like(kept_weights)
+    own = np.zeros((len(cluster), basis.shape[1]), np.float32)
     own[:, 0] = 1.0
-    n_c = basis.shape[0]
-    errors = [np.bincount(cluster, ft.assigned_sse(basis, w, cluster, *held, None, cfg.intensity_weight), minlength=n_c)
-              for w in (kept_weights, own)]
-    return errors[0] < (1.0 - cfg.validation_margin) * errors[1]
+    return held_projected < (1.0 - cfg.validation_margin) * _heldout_errors(basis, cluster, own, held, cfg)

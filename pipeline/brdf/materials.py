@@ -15,7 +15,8 @@ Steps (``MaterialFit.timings`` keys)
              cluster keeps them only where they predict held-out shots better than its BRDF
     pfa      seed 7.1: bases refined on up to ``pfa_subset`` lumitexels per cluster, everything
              re-projected; a cluster keeps its refined basis only if the error over all of its
-             lumitexels went down (so F-RMS <= P-RMS by construction)
+             lumitexels went down (so F-RMS <= P-RMS by construction) and, with the shots
+             known, the held-out shots' error too
     rms      1-RMS (one pass over all samples); C-, P- and F-RMS come out of the projection
              kernel (plain normal equations accumulated next to the weighted ones)
     lobe_shapes  a colour channel's lobes in the shape the other channels share where its
@@ -764,7 +765,8 @@ def _project_in_texture(params, cluster, offsets, u, v, r, texel, n_samples, cfg
     With ``split`` (kept and held-out shots, :func:`fitting.split_by_shot`), each cluster keeps
     the projection only where it predicts the held-out shots better than the cluster's own BRDF
     (:func:`_projection_pays`); elsewhere its lumitexels take the cluster BRDF (weight 1 on slot
-    0) and its basis is not refined.
+    0) and its basis is not refined. A refined basis is kept where it lowers the error of all
+    the cluster's samples and, with ``split``, of the held-out shots (weights from the kept ones).
 
     Returns
     -------

@@ -46,6 +46,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import fitting as ft
+from . import lafortune as lf
 from . import plausibility as pl
 
 #: Integer resolution of one Potts unit in :func:`graph_cut`.
@@ -217,13 +218,8 @@ def without_unseen_lobes(params) -> np.ndarray:
     -------
     (C, 3, P) float64.
     """
-    out = np.array(params, dtype=np.float64)
-    diffuse, peak = pl.lobe_peaks(out)
-    weak = (peak > 0) & (peak < diffuse)
-    out[weak, :, 1::3] = 0.0
-    out[weak, :, 2::3] = 0.0
-    out[weak, :, 3::3] = 1.0
-    return out
+    diffuse, peak = pl.lobe_peaks(params)
+    return lf.without_lobes(params, (peak > 0) & (peak < diffuse))
 
 
 def neutralise_twins(unary, probed, twins, copy: bool = True) -> np.ndarray:
@@ -232,8 +228,7 @@ def neutralise_twins(unary, probed, twins, copy: bool = True) -> np.ndarray:
     Parameters
     ----------
     unary : (L, C) float data terms; probed : (L, C) bool from :func:`lobe_probed`.
-    twins : (C, C) bool ``[twin, glossy]`` (:func:`pair_twins`), or (C,) int: for each
-        candidate the glossy candidate it is the lobe-free twin of, or -1.
+    twins : (C, C) bool ``[twin, glossy]`` (:func:`pair_twins`, :func:`twin_matrix`).
     copy : bool, False to change a float64 ``unary`` in place (a copy of a 7.5 M x 18 table is a
         gigabyte).
 
@@ -244,17 +239,13 @@ def neutralise_twins(unary, probed, twins, copy: bool = True) -> np.ndarray:
     become the least of ``D_i(twin)`` and the ``D_i(g')`` of every ``g'`` it has none in.
     """
     out = np.array(unary, dtype=np.float64) if copy else np.asarray(unary, dtype=np.float64)
-    twins = np.asarray(twins)
-    twins = twin_matrix(twins) if twins.ndim == 1 else twins
-    for twin in np.flatnonzero(twins.any(axis=1)):  # a handful of labels
-        glossy = np.flatnonzero(twins[twin])
+    for twin in np.flatnonzero(np.asarray(twins).any(axis=1)):  # a handful of labels
+        blind = {g: ~probed[:, g] for g in np.flatnonzero(twins[twin])}
         least = out[:, twin].copy()
-        for g in glossy:
-            blind = ~probed[:, g]
-            least[blind] = np.minimum(least[blind], out[blind, g])
-        for g in glossy:
-            blind = ~probed[:, g]
-            out[blind, g] = least[blind]
+        for g, rows in blind.items():
+            least[rows] = np.minimum(least[rows], out[rows, g])
+        for g, rows in blind.items():
+            out[rows, g] = least[rows]
         out[:, twin] = least
     return out
 

@@ -92,6 +92,19 @@ def join_params(rho_d, cxy, cz, n) -> np.ndarray:
     return np.concatenate([rho_d[..., None].astype(lobes.dtype, copy=False), lobes], axis=-1)
 
 
+def without_lobes(params: np.ndarray, which=None) -> np.ndarray:
+    """BRDFs ``(..., 3, P)`` with their lobes switched off (``Cxy = Cz = 0``, ``N = 1``: base 0,
+    value 0), the diffuse kept; ``which`` (...) bool selects the BRDFs (None: all). float64."""
+    out = np.array(params, dtype=np.float64)
+    view = out if which is None else out[np.asarray(which, bool)]  # a copy when selected
+    view[..., 1::3] = 0.0
+    view[..., 2::3] = 0.0
+    view[..., 3::3] = 1.0
+    if which is not None:
+        out[np.asarray(which, bool)] = view
+    return out
+
+
 def lower_bounds(lobes: int) -> np.ndarray:
     """Box lower bounds ``(3, P)`` float64 (see module docstring)."""
     row = [0.0] + [-C_MAX, 0.0, N_MIN] * int(lobes)

@@ -351,16 +351,6 @@ def _pad_lobes(params, k):
     return np.concatenate([p, np.broadcast_to(zero, p.shape[:-1] + zero.shape)], axis=-1)
 
 
-def _without_lobes(params):
-    """The BRDFs with every lobe switched off (Cxy = Cz = 0): the matte twin of each material,
-    a candidate the clustering rarely offers when the twins share a colour."""
-    p = np.array(params, dtype=np.float64)
-    p[..., 1::3] = 0.0
-    p[..., 2::3] = 0.0
-    p[..., 3::3] = 1.0
-    return p
-
-
 def _rms(basis, weights, cluster, offsets, u, v, r, n_samples):
     sse = ft.assigned_sse(basis, weights, cluster, offsets, u, v, r, None, 1.0)
     return ft.rms_of(sse.sum(), n_samples), sse
@@ -621,7 +611,7 @@ def _coherent(params, cluster, offsets, u, v, r, position, split, lobes, cfg: Ma
     params : (C', 3, P) float64; cluster : (L,) int32; figures : dict (``labels_kept``,
         ``labels_heldout_gain``: relative held-out error decrease, None without shots).
     """
-    candidates = np.concatenate([params, _without_lobes(params)])
+    candidates = np.concatenate([params, lf.without_lobes(params)])  # the matte twin of each
     twin_of = np.r_[np.full(len(params), -1), np.arange(len(params))]
     data = split[0] if split is not None else (offsets, u, v, r)
     label_params, labels, _ = lb.coherent_labels(

@@ -205,14 +205,16 @@ def share_lobe_shapes(params: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.nd
     clipped = r[:, 3:4] != 0 if r.shape[1] > 3 else np.zeros((len(r), 1), bool)
     exact = ~clipped[:, 0]
     shared = _one_shape_per_lobe(own, u[exact], v[exact])
+    # only a highlight brighter than its shared shape allows (PEAK_SUPPORT: what a sample inside
+    # its half maximum supports) is reshaped; a channel within that keeps its own fit
+    brighter = _channel_peaks(own) > PEAK_SUPPORT * _channel_peaks(shared)  # (3,)
+    if not brighter.any():
+        return own
     errors = []
     for p in (own, shared):
         residual = lf.radiance(p, u, v) - r[:, :3]
         residual = np.where(clipped, np.minimum(residual, 0.0), residual)  # a clipped sample: a lower bound
         errors.append((residual ** 2).sum(axis=0))
-    # only a highlight brighter than its shared shape allows (PEAK_SUPPORT: what a sample inside
-    # its half maximum supports) is reshaped; a channel within that keeps its own fit
-    brighter = _channel_peaks(own) > PEAK_SUPPORT * _channel_peaks(shared)  # (3,)
     keep_own = (errors[0] < (1.0 - margin) * errors[1]) | ~brighter
     shared[keep_own] = own[keep_own]
     return shared

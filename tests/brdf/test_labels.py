@@ -81,7 +81,7 @@ def test_lobe_probed_marks_only_lumitexels_with_a_sample_in_the_lobe():
 def test_neutralise_twins_equalises_only_where_the_lobe_was_not_probed():
     unary = np.array([[1.0, 2.0], [5.0, 3.0], [4.0, 9.0]])
     probed = np.array([[False, False], [False, False], [True, False]])
-    out = lb.neutralise_twins(unary, probed, np.array([-1, 0]))
+    out = lb.neutralise_twins(unary, probed, lb.twin_matrix(np.array([-1, 0])))
     assert np.array_equal(out, [[1.0, 1.0], [3.0, 3.0], [4.0, 9.0]])
     assert np.array_equal(unary, [[1.0, 2.0], [5.0, 3.0], [4.0, 9.0]])  # a copy
 

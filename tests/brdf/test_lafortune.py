@@ -97,3 +97,12 @@ def test_bounds_and_energy_constraint_gradient():
 def test_bad_shapes_raise():
     with pytest.raises(ValueError):
         lf.evaluate(np.zeros((3, 5)), _dirs(3), _dirs(3))
+
+
+def test_without_lobes_keeps_the_diffuse_and_only_the_chosen_brdfs():
+    params = np.random.default_rng(0).uniform(0.1, 2.0, (4, 3, 7))
+    off = lf.without_lobes(params)
+    u = np.tile([0.0, 0.0, 1.0], (5, 1))
+    assert np.allclose(lf.evaluate(off[0], u, u), params[0, :, 0])  # the diffuse alone
+    some = lf.without_lobes(params, [True, False, True, False])
+    assert np.array_equal(some[[0, 2]], off[[0, 2]]) and np.array_equal(some[[1, 3]], params[[1, 3]])

@@ -400,21 +400,23 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
 
 
 def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
-                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, reference=None):
-    """Eq. 7's normal equations of every lumitexel in its cluster's basis.
+                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, reference=None, sel=None):
+    """Eq. 7's normal equations of every (selected) lumitexel in its cluster's basis.
 
     Parameters
     ----------
-    basis : (C, B, 3, P) float64; nbasis : (C,) int64; cluster : (L,) int32 (contiguous).
+    basis : (C, B, 3, P) float64; nbasis : (C,) int64; cluster : (n,) int32 (contiguous), the
+        cluster of each selected lumitexel.
     offsets, u, v, r : the lumitexel samples (:mod:`fitting` layout).
     reference : (C, B) float, each cluster's BRDF as weights of its basis, where censored
         samples are linearised (:func:`_censored_target`); None: basis slot 0 is the cluster BRDF.
+    sel : (n,) int lumitexels, None = all (n = L).
 
     Returns
     -------
-    ata : (L, B, B) float64; atb : (L, B) float64.
+    ata : (n, B, B) float64; atb : (n, B) float64.
     """
-    sel = ft._sel(offsets, None)
+    sel = ft._sel(offsets, sel)
     bmax = basis.shape[1]
     ata = np.zeros((len(sel), bmax, bmax))
     atb = np.zeros((len(sel), bmax))
@@ -426,9 +428,10 @@ def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
     return ata, atb
 
 
-def lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights) -> np.ndarray:
-    """``(L, 2)`` plain SSE per lumitexel with ``weights (L, B)`` / with basis slot 0 alone."""
-    sel = ft._sel(offsets, None)
+def lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights, sel=None) -> np.ndarray:
+    """``(n, 2)`` plain SSE per (selected, ``sel (n,)``, None = all) lumitexel with ``weights
+    (n, B)`` / with basis slot 0 alone; ``cluster (n,)`` of the selected lumitexels."""
+    sel = ft._sel(offsets, sel)
     sse = np.zeros((len(sel), 2))
     with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
         _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, np.ascontiguousarray(weights), sse)
@@ -754,9 +757,16 @@ def prior_solve(ata, atb, cluster, nbasis, prior, ridge, held_from=None, held_su
     return out
 
 
+#: Lumitexels of one chunk of :func:`project_multiscale` (its normal equations and pooling
+#: images: ~1.5 kB per lumitexel with 6 basis BRDFs, so ~0.4 GB a chunk). A cluster up to this
+#: size is one chunk, its lumitexels all at once, as before chunking.
+MULTISCALE_CHUNK = 2 ** 18
+
+
 def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_radius: int = 8,
                        fine_radius: int = 2, intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT,
-                       ridge: float = None, fine_ridge: float = 0.1, prior_weights=None):
+                       ridge: float = None, fine_ridge: float = 0.1, prior_weights=None,
+                       chunk: int = MULTISCALE_CHUNK):
     """Eq. 7 in two scales: weights from wide same-cluster pooling, then refined per texel.
 
     coarse: each lumitexel's normal equations summed over the same-cluster lumitexels of a
@@ -769,6 +779,8 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
 
     prior_weights : (C, B) weights that reproduce each cluster's BRDF in its basis (the
         ridge's target); None = (1, 0, ..., 0), the basis starting with the cluster BRDF.
+    chunk : lumitexels solved at once (:func:`pooling_chunks`): memory is bounded by the chunk,
+        not the object; the weights are those of the whole cluster at once.
 
     Returns
     -------
@@ -780,28 +792,82 @@ def project_multiscale(basis, nbasis, cluster, offsets, u, v, r, texel, coarse_r
     basis = np.ascontiguousarray(basis, dtype=np.float64)
     nbasis = np.ascontiguousarray(nbasis, np.int64)
     cluster = np.ascontiguousarray(cluster, np.int32)
-    n_c = basis.shape[0]
-    ata, atb = normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight)
-    with ft.threads_for(ft.sample_count(offsets, None) * bmax):
-        if prior_weights is None:
-            prior = np.zeros((n_sel, bmax))
-            prior[:, 0] = 1.0
-        else:
-            prior = np.ascontiguousarray(np.asarray(prior_weights, np.float64)[cluster])
-        stack = stack_normal_equations(ata, atb)
+    texel = np.asarray(texel, dtype=np.int64)
+    if prior_weights is None:
+        prior_of = np.zeros((basis.shape[0], bmax))
+        prior_of[:, 0] = 1.0
+    else:
+        prior_of = np.asarray(prior_weights, np.float64)
+    weights = np.zeros((n_sel, bmax), np.float32)
+    sse = np.zeros((n_sel, 2))
+    # a lumitexel's pooled equations reach 2 coarse_radius (two box passes) or fine_radius away
+    reach = max(2 * coarse_radius, fine_radius, 0)
+    for inner, outer in pooling_chunks(cluster, texel, reach, chunk):
+        chunk_weights = _multiscale_chunk(basis, nbasis, cluster[outer], offsets, u, v, r, texel[outer],
+                                          outer, coarse_radius, fine_radius, intensity_weight, ridge,
+                                          fine_ridge, prior_of)[inner]
+        rows = outer[inner]
+        weights[rows] = chunk_weights
+        sse[rows] = lumitexel_sse(basis, nbasis, cluster[rows], offsets, u, v, r, chunk_weights, sel=rows)
+    return weights, sse
 
+
+def pooling_chunks(cluster, texel, reach: int, budget: int):
+    """Split lumitexels into chunks whose texture-space pooling can be done on its own.
+
+    Pooling never crosses clusters, so each cluster is a chunk; a cluster of more than
+    ``budget`` lumitexels is cut into bands of texel rows of about ``budget`` lumitexels, each
+    with a margin of ``reach`` rows of the same cluster on both sides: the pooled equations of
+    the band's own lumitexels then are the same as over the whole cluster.
+
+    Parameters
+    ----------
+    cluster : (L,) int; texel : (L, 2) int (column, row); reach : int >= 0; budget : int >= 1.
+
+    Yields
+    ------
+    inner : (m,) int64 positions, in ``outer``, of the chunk's own lumitexels;
+    outer : (n,) int64 lumitexels whose equations the chunk needs (its own and the margin's),
+        ascending, so that a whole cluster is passed in its original order.
+    """
+    order = np.argsort(cluster, kind="stable")
+    bounds = np.searchsorted(cluster[order], np.arange(int(cluster.max()) + 2 if len(cluster) else 1))
+    for k in range(len(bounds) - 1):
+        members = order[bounds[k]:bounds[k + 1]]
+        if len(members) <= budget:
+            if len(members):
+                yield np.arange(len(members)), members
+            continue
+        rows = texel[members, 1]
+        by_row = members[np.argsort(rows, kind="stable")]
+        sorted_rows = np.sort(rows, kind="stable")
+        cuts = np.unique(sorted_rows[np.arange(budget, len(members), budget)])
+        edges = np.unique(np.concatenate([[sorted_rows[0]], cuts, [sorted_rows[-1] + 1]]))
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            a, b = np.searchsorted(sorted_rows, [lo - reach, hi + reach])
+            outer = np.sort(by_row[a:b])
+            own = (texel[outer, 1] >= lo) & (texel[outer, 1] < hi)
+            yield np.flatnonzero(own), outer
+
+
+def _multiscale_chunk(basis, nbasis, cluster, offsets, u, v, r, texel, sel, coarse_radius, fine_radius,
+                      intensity_weight, ridge, fine_ridge, prior_of) -> np.ndarray:
+    """:func:`project_multiscale`'s weights ``(n, B)`` of the lumitexels ``sel (n,)`` (clusters
+    ``cluster (n,)``, texels ``texel (n, 2)``), pooled among themselves."""
+    n_c = basis.shape[0]
+    ata, atb = normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, sel=sel)
+    with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
+        prior = np.ascontiguousarray(prior_of[cluster])
+        stack = stack_normal_equations(ata, atb)
         if coarse_radius > 0:
             ata_c, atb_c = unstack_normal_equations(_box_pool(stack, cluster, texel, n_c, coarse_radius))
-            coarse = prior_solve(ata_c, atb_c, cluster, nbasis, prior, float(ridge))
+            prior = prior_solve(ata_c, atb_c, cluster, nbasis, prior, float(ridge))
             del ata_c, atb_c
-            prior = coarse
             fr = fine_ridge
         else:
             fr = ridge
         if fine_radius > 0:
-            ata_f, atb_f = unstack_normal_equations(_box_pool(stack, cluster, texel, n_c, fine_radius, passes=1))
-        else:
-            ata_f, atb_f = ata, atb
-        weights = prior_solve(ata_f, atb_f, cluster, nbasis, prior, float(fr))
-    sse = lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights)
-    return weights.astype(np.float32), sse
+            del ata, atb
+            ata, atb = unstack_normal_equations(_box_pool(stack, cluster, texel, n_c, fine_radius, passes=1))
+        del stack
+        return prior_solve(ata, atb, cluster, nbasis, prior, float(fr))

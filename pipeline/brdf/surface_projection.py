@@ -46,6 +46,8 @@ The numeric core only (no USD); shapes follow :mod:`projection`.
 """
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import scipy.sparse as sparse
 from scipy.sparse.csgraph import connected_components
@@ -163,15 +165,34 @@ def surface_voxels(position, group_of_lumitexel, voxel: float):
     voxel_of : (L,) int64, voxel of each lumitexel; voxel_group : (V,) int64;
     centre : (V, 3) float64, mean position of each voxel's lumitexels.
     """
-    position = np.asarray(position, dtype=np.float64)
-    cell = np.floor(position / voxel).astype(np.int64)
-    key = np.concatenate([np.asarray(group_of_lumitexel, np.int64)[:, None], cell], axis=1)
-    unique, voxel_of = np.unique(key, axis=0, return_inverse=True)
-    voxel_of = voxel_of.ravel()
-    counts = np.bincount(voxel_of, minlength=len(unique))
-    centre = np.zeros((len(unique), 3))
-    np.add.at(centre, voxel_of, position)
-    return voxel_of, unique[:, 0], centre / counts[:, None]
+    position = np.asarray(position)
+    columns = [np.asarray(group_of_lumitexel, np.int64)] + [
+        np.floor(position[:, i].astype(np.float64) / voxel).astype(np.int64) for i in range(3)]
+    group_index, voxel_of = _unique_rows(columns)
+    counts = np.bincount(voxel_of, minlength=len(group_index))
+    centre = np.stack([np.bincount(voxel_of, position[:, i].astype(np.float64), minlength=len(group_index))
+                       for i in range(3)], axis=1)
+    return voxel_of, group_index, centre / counts[:, None]
+
+
+def _unique_rows(columns):
+    """The rows of the ``(n, d)`` int64 table whose columns are ``columns`` (d arrays (n,)), as
+    ``np.unique(table, axis=0, return_inverse=True)`` orders them: ``(first column of each
+    unique row (m,), inverse (n,))``. Through one mixed-radix int64 per row where the ranges
+    allow: the same lexicographic order, while sorting whole rows took 35 % of the surface
+    projection on 7.5 M lumitexels."""
+    if len(columns[0]) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    low = [int(c.min()) for c in columns]
+    span = [int(c.max()) - lo + 1 for c, lo in zip(columns, low)]
+    if np.prod(np.array(span, np.float64)) >= 2.0 ** 62:
+        unique, inverse = np.unique(np.stack(columns, axis=1), axis=0, return_inverse=True)
+        return unique[:, 0], inverse.ravel()
+    code = columns[0] - low[0]
+    for column, lo, size in zip(columns[1:], low[1:], span[1:]):
+        code = code * size + (column - lo)
+    codes, inverse = np.unique(code, return_inverse=True)
+    return codes // int(np.prod(np.array(span[1:], np.int64))) + low[0], inverse.ravel()
 
 
 def gaussian_voxel_matrix(centre, voxel_group, sigma: float) -> sparse.csr_matrix:
@@ -235,16 +256,17 @@ class SurfacePyramid:
         self.cluster = np.asarray(cluster_of_lumitexel, np.int64)
         n_lum = len(self.group)
         self.n_clusters = int(self.cluster.max()) + 1 if n_lum else 0
-        self.cluster_sum = sparse.csr_matrix((np.ones(n_lum), (self.cluster, np.arange(n_lum))),
-                                             shape=(self.n_clusters, n_lum))
+        # lumitexel -> cluster / voxel sums are index arrays; their sparse matrices are built
+        # where used (:func:`_sum_matrix`, 120 MB each for 7.5 M lumitexels), for a chunk's range only
         membership = sparse.csr_matrix((np.ones(n_lum), (np.arange(n_lum), self.cluster)), shape=(n_lum, self.n_clusters))
-        self.levels = []  # (aggregate, blur, voxel cluster, link from the level before)
+        self.levels = []  # (voxel of each lumitexel, blur, voxel cluster, link from the level before)
         before = None  # (centre, voxel_group, voxel) of the level before; None: the whole cluster
         for scale in levels:
             width = sigma * scale
             voxel = width / voxels_per_sigma
             voxel_of, voxel_group, centre = surface_voxels(position, self.group, voxel)
-            aggregate = sparse.csr_matrix((np.ones(n_lum), (voxel_of, np.arange(n_lum))), shape=(len(centre), n_lum))
+            voxel_of = voxel_of.astype(np.int32 if len(centre) < 2 ** 31 else np.int64)
+            aggregate = _sum_matrix(voxel_of, len(centre))
             blur = gaussian_voxel_matrix(centre, voxel_group, width)
             # the first level starts from its lumitexels' cluster solves (see :meth:`targets`)
             link = None if before is None else interpolation_matrix(*before[:2], centre, voxel_group, before[2])
@@ -252,16 +274,34 @@ class SurfacePyramid:
             voxel_cluster = np.asarray((aggregate @ membership).argmax(axis=1)).ravel()
             if link is None:  # the first level's Gaussian-weighted lumitexel counts
                 self.first_count = np.maximum(blur @ np.asarray(aggregate.sum(axis=1)).ravel(), 1e-12)
-            self.levels.append((aggregate, blur, voxel_cluster, link))  # blur @ aggregate is much denser
+            del aggregate
+            self.levels.append((voxel_of, blur, voxel_cluster, link))  # blur @ aggregate is much denser
             before = (centre, voxel_group, voxel)
-        self.to_lumitexels = None if before is None else interpolation_matrix(*before[:2], position, self.group, before[2])
+        del membership
+        # the finest level -> lumitexel interpolation (k per lumitexel: ~1 GB for 7.5 M of them) is
+        # built for the lumitexels asked for (:meth:`at`), the last rows' kept for the next call
+        self.finest = before
+        self.position = np.asarray(position)  # as given (float32: half the memory); rows are converted
+        self._interpolation = (None, None)
 
     def pool(self, stack) -> list:
         """Pooled normal equations: each whole cluster's ``(C, S)``, then each level's ``(V_l, S)``.
 
         stack : (L, S) stacked normal equations per lumitexel.
         """
-        return [self.cluster_sum @ stack] + [blur @ (aggregate @ stack) for aggregate, blur, _, _ in self.levels]
+        return [_sum_matrix(self.cluster, self.n_clusters) @ stack] + [
+            blur @ (_sum_matrix(voxel_of, blur.shape[0]) @ stack) for voxel_of, blur, _, _ in self.levels]
+
+    def pool_streamed(self, parts) -> list:
+        """:meth:`pool` of equations given in parts: ``parts`` yields ``(rows (n,) int, stack
+        (n, S))`` with every lumitexel in one part, so the whole ``(L, S)`` is never held."""
+        sums = None
+        for rows, stack in parts:
+            span = slice(int(rows[0]), int(rows[-1]) + 1)  # consecutive rows (_row_chunks)
+            part = [_sum_matrix(self.cluster[span], self.n_clusters) @ stack] + [
+                _sum_matrix(voxel_of[span], blur.shape[0]) @ stack for voxel_of, blur, _, _ in self.levels]
+            sums = part if sums is None else [a + b for a, b in zip(sums, part)]
+        return [sums[0]] + [blur @ summed for summed, (_, blur, _, _) in zip(sums[1:], self.levels)]
 
     def targets(self, pooled, cluster_prior, nbasis, ridge: float, fixed_peak: bool = True, rows=None) -> np.ndarray:
         """Pooled weights at every lumitexel, coarse to fine, each solve pulled to the one before.
@@ -276,21 +316,50 @@ class SurfacePyramid:
         -------
         (L, B) float64 (``(n, B)`` with ``rows``)
         """
+        return self.at(self.level_weights(pooled, cluster_prior, nbasis, ridge, fixed_peak), rows)
+
+    def at(self, weights, rows=None) -> np.ndarray:
+        """The finest level's weights ``(V, B)`` (:meth:`level_weights`) at the lumitexels ``rows``
+        (None = all): ``(n, B)`` float64."""
+        if self.finest is None:
+            return weights if rows is None else weights[rows]
+        return self.interpolation(rows) @ weights
+
+    def interpolation(self, rows=None) -> sparse.csr_matrix:
+        """``(n, V)`` :func:`interpolation_matrix` from the finest level to the lumitexels ``rows``
+        (None = all); the one of the last ``rows`` asked for is reused (the validation asks for
+        the same rows once per fold and candidate)."""
+        key = None if rows is None else hashlib.sha1(np.ascontiguousarray(rows, np.int64).tobytes()).digest()
+        if self._interpolation[1] is None or self._interpolation[0] != key:
+            points = slice(None) if rows is None else rows
+            centre, voxel_group, voxel = self.finest
+            self._interpolation = (key, interpolation_matrix(centre, voxel_group, self.position[points],
+                                                             self.group[points], voxel))
+        return self._interpolation[1]
+
+    def level_weights(self, pooled, cluster_prior, nbasis, ridge: float, fixed_peak: bool = True) -> np.ndarray:
+        """The solves of :meth:`targets` before the lumitexels: the finest level's ``(V, B)``
+        (each lumitexel's cluster solve ``(L, B)`` without levels)."""
         weights = _solve_pooled(pooled[0], cluster_prior, np.arange(self.n_clusters), nbasis, ridge, fixed_peak)
         weights = weights[self.cluster]  # (L, B)
-        for level_pooled, (aggregate, blur, voxel_cluster, link) in zip(pooled[1:], self.levels):
+        for level_pooled, (voxel_of, blur, voxel_cluster, link) in zip(pooled[1:], self.levels):
             if link is None:
                 # the first level's prior: the cluster solves of its lumitexels, averaged with the
                 # level's own Gaussian. The clusters cut a material whose lobe varies smoothly
                 # into pieces; a voxel-sharp prior kept their steps (blob: red plastic split in
                 # two relit 0.073 instead of 0.041 on a shot across the cut)
-                prior = (blur @ (aggregate @ weights)) / self.first_count[:, None]
+                prior = (blur @ (_sum_matrix(voxel_of, blur.shape[0]) @ weights)) / self.first_count[:, None]
             else:
                 prior = link @ weights
             weights = _solve_pooled(level_pooled, prior, voxel_cluster, nbasis, ridge, fixed_peak)
-        if self.to_lumitexels is None:
-            return weights if rows is None else weights[rows]
-        return (self.to_lumitexels if rows is None else self.to_lumitexels[rows]) @ weights
+        return weights
+
+
+def _sum_matrix(index, n_out: int) -> sparse.csc_matrix:
+    """``(n_out, n)`` sparse matrix summing ``n`` lumitexels into ``index (n,)`` (cluster or voxel):
+    one 1 per column, column-compressed (its products are the same bits as row-compressed)."""
+    n = len(index)
+    return sparse.csc_matrix((np.ones(n), (index, np.arange(n))), shape=(n_out, n))
 
 
 def _solve_pooled(stack, prior, cluster, nbasis, ridge: float, fixed_peak: bool = True) -> np.ndarray:
@@ -424,8 +493,11 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
     pyramid = SurfacePyramid(position, group_l, cluster, sigma, levels, voxels_per_sigma)
     cluster_prior = np.asarray(prior, dtype=np.float64)
-    # censored samples are linearised at each cluster's own BRDF (slot 0 here is a diffuse basis)
-    ata, atb = pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, cluster_prior)
+    validate = group_ridge is None and len(candidates) > 1 and sample_shot is not None
+    # censored samples are linearised at each cluster's own BRDF (slot 0 here is a diffuse basis);
+    # the whole object's equations are held only for the validation (else built chunk by chunk)
+    ata, atb = (pj.normal_equations(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, cluster_prior)
+                if validate or len(cluster) <= SOLVE_CHUNK else (None, None))
 
     def weights_for(pooled_, ata_, atb_, value, rows=None):
         """Weights of every lumitexel (or of ``rows``, whose ``ata_``/``atb_`` these are)."""
@@ -440,7 +512,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     heldout_sse = None
     if group_ridge is not None:
         candidates, pick = np.unique(np.asarray(group_ridge, dtype=np.float64), return_inverse=True)
-    elif len(candidates) > 1 and sample_shot is not None:
+    elif validate:
         sample_shot = np.asarray(sample_shot)
         if len(sample_shot) != offsets[-1] or folds < 2:
             raise ValueError(f"validation needs one shot per sample ({len(sample_shot)} for {offsets[-1]}) "
@@ -455,13 +527,65 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     chosen = candidates[pick]
     if heldout_limit is not None and heldout_sse is not None and heldout_sse > heldout_limit:
         return None, None, chosen, heldout_sse
-    weights = np.zeros(atb.shape)
-    pooled = pyramid.pool(pj.stack_normal_equations(ata, atb))
-    for value in np.unique(chosen):
-        mine = chosen[group_l] == value
-        weights[mine] = weights_for(pooled, ata, atb, value)[mine]
-    sse = pj.lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights)[:, 0]
-    return weights.astype(np.float32), sse, chosen, heldout_sse
+    weights, sse = _solve_in_chunks(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, cluster_prior,
+                                    pyramid, chosen[group_l], prior_l, fine_ridge, fixed_peak,
+                                    None if ata is None else (ata, atb))
+    return weights, sse, chosen, heldout_sse
+
+
+#: Lumitexels whose normal equations :func:`project_surface`'s final solve holds at once (~1 kB
+#: each with 8 basis BRDFs): an object up to this size is solved in one piece.
+SOLVE_CHUNK = 1 << 18
+
+
+def _row_chunks(n: int, size: int | None = None):
+    """Consecutive ``(m,)`` int64 row ranges of at most ``size`` (None: :data:`SOLVE_CHUNK`)
+    covering ``range(n)``."""
+    size = SOLVE_CHUNK if size is None else int(size)
+    for start in range(0, n, size):
+        yield np.arange(start, min(start + size, n), dtype=np.int64)
+
+
+def _solve_in_chunks(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, reference, pyramid, ridge_l,
+                     prior_l, fine_ridge, fixed_peak, equations=None):
+    """:func:`project_surface`'s weights and SSE of every lumitexel, ``(L, B)`` float32 and
+    ``(L,)`` float64, in chunks of :data:`SOLVE_CHUNK` lumitexels.
+
+    The pooled equations are sums over lumitexels, so they are accumulated chunk by chunk; each
+    chunk's own equations are then built again for its solve (one more pass over the samples,
+    against holding ``(L, B, B)`` for the whole object). ``ridge_l (L,)`` is each lumitexel's
+    chosen ridge; each ridge's pooled solves are done once. ``equations``: ``(ata, atb)`` of
+    every lumitexel when the caller has them already (used when one chunk holds them all).
+    """
+    n_lum = len(cluster)
+    chunks = list(_row_chunks(n_lum))
+
+    def own_equations(rows):
+        if equations is None:
+            return pj.normal_equations(basis, nbasis, cluster[rows], offsets, u, v, r, intensity_weight, reference,
+                                       sel=rows)
+        return equations if len(chunks) == 1 else (equations[0][rows], equations[1][rows])
+
+    if len(chunks) == 1:
+        pooled = pyramid.pool(pj.stack_normal_equations(*own_equations(chunks[0])))
+    else:
+        pooled = pyramid.pool_streamed((rows, pj.stack_normal_equations(*own_equations(rows))) for rows in chunks)
+    level = {value: pyramid.level_weights(pooled, reference, nbasis, value, fixed_peak) for value in np.unique(ridge_l)}
+    weights = np.zeros((n_lum, basis.shape[1]), np.float32)
+    sse = np.zeros(n_lum)
+    for rows in chunks:
+        ata, atb = own_equations(rows)
+        chunk = np.zeros((len(rows), basis.shape[1]))
+        for value, solves in level.items():
+            mine = np.flatnonzero(ridge_l[rows] == value)
+            if len(mine) == 0:
+                continue
+            at = rows[mine]
+            chunk[mine] = _own_solve(ata[mine], atb[mine], cluster[at], nbasis, pyramid.at(solves, at), prior_l[at],
+                                     fine_ridge, fixed_peak)
+        weights[rows] = chunk
+        sse[rows] = pj.lumitexel_sse(basis, nbasis, cluster[rows], offsets, u, v, r, chunk, sel=rows)[:, 0]
+    return weights, sse
 
 
 #: Lumitexels the surface projection's validation and its safeguard look at, at most: a larger

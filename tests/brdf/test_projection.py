@@ -137,6 +137,23 @@ def test_multiscale_projection_keeps_the_cluster_brdf_and_fills_unmeasured():
     assert np.median(np.abs(pred[~empty] - 1.0)) < 0.1
 
 
+def test_multiscale_projection_in_row_bands_gives_the_weights_of_the_whole_cluster():
+    # two clusters, one cut into bands of ~40 lumitexels: each band's margin must hold every
+    # same-cluster lumitexel its pooled equations reach (2 coarse radii), or its weights differ
+    d = sy.make_lumitexels(2, width=24, height=20, samples=(4, 9), empty_fraction=0.1, seed=7)
+    cluster = d.material.astype(np.int32)
+    basis = np.stack([np.stack([p, p * [[1.3, 1, 1, 1]], p * [[0.7, 1, 1, 1]]]) for p in d.material_params])
+    args = (basis, np.array([3, 3]), cluster, d.offsets, d.u, d.v, d.r, d.texel)
+    whole, whole_sse = pj.project_multiscale(*args, coarse_radius=2, fine_radius=1)
+    chunks = list(pj.pooling_chunks(cluster, d.texel, 4, 40))
+    assert len(chunks) > 4
+    own = np.concatenate([outer[inner] for inner, outer in chunks])
+    assert np.array_equal(np.sort(own), np.arange(len(cluster)))  # every lumitexel in one band
+    banded, banded_sse = pj.project_multiscale(*args, coarse_radius=2, fine_radius=1, chunk=40)
+    np.testing.assert_allclose(banded, whole, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(banded_sse, whole_sse, rtol=1e-6, atol=1e-12)
+
+
 def test_censored_samples_enter_the_projection_only_where_under_predicted():
     from pipeline.brdf import lafortune as lf
 

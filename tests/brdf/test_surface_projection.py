@@ -145,6 +145,26 @@ def test_leave_shots_out_validation_picks_the_ridge_that_predicts_held_out_shots
     np.testing.assert_array_equal(kept, weights)
 
 
+def test_surface_projection_in_chunks_gives_the_weights_of_the_whole_object(monkeypatch):
+    # two groups with their own ridges: the pooled equations summed chunk by chunk, each chunk's
+    # own equations built again, must give the one-piece solve's weights and SSE
+    texel, position, truth, offsets, u, v, r = _plane_capture()
+    clusters = np.stack([RED, RED[[2, 1, 0]]])
+    group = sp.material_groups(clusters)
+    assert len(set(group)) == 2
+    basis, nbasis, prior = sp.group_bases(clusters, group)
+    cluster = (texel[:, 1] % 7 == 0).astype(np.int32)
+    args = (basis, nbasis, prior, group, cluster, offsets, u, v, r, position)
+    options = dict(sigma=0.004, levels=(4.0, 2.0, 1.0, 0.5), group_ridge=np.array([1e-3, 3.0]))
+    whole, whole_sse, chosen, _ = sp.project_surface(*args, **options)
+    assert chosen.tolist() == [1e-3, 3.0]
+    monkeypatch.setattr(sp, "SOLVE_CHUNK", 97)  # not a divisor of the lumitexel count
+    assert len(list(sp._row_chunks(len(cluster)))) > 5
+    chunked, chunked_sse, _, _ = sp.project_surface(*args, **options)
+    np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(chunked_sse, whole_sse, rtol=1e-6, atol=1e-12)
+
+
 def test_validation_needs_a_shot_per_sample_and_two_folds():
     texel, position, truth, offsets, u, v, r = _plane_capture(size=6, seen=2)
     clusters = RED[None]

@@ -42,6 +42,7 @@ samples: the RMS figures are over uncensored samples (:func:`uncensored_count`).
 from __future__ import annotations
 
 import math
+import mmap
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -56,6 +57,7 @@ from . import lafortune as lf
 DEFAULT_INTENSITY_WEIGHT = 2.0
 EXPONENT_STARTS = (3.0, 12.0, 50.0, 200.0, 1000.0)
 _BLOCKS = 64  # reduction blocks of the parallel kernels (>> cores, keeps the result deterministic)
+_WORK_BLOCKS = 1024  # blocks of the per-lumitexel kernels that share work arrays (>> cores: balance)
 
 
 #: below this many sample x BRDF evaluations a kernel runs on one thread: waking the worker
@@ -140,7 +142,7 @@ def _jac_into(params, j, c, dxy, dz, uz, jac):
     jac[j, c, 0] = uz
     for i in range(k):
         b = params[j, c, 1 + 3 * i] * dxy + params[j, c, 2 + 3 * i] * dz
-        if b > 0.0:
+        if b > 0.0 and not lf.negligible_lobe(b, params[j, c, 3 + 3 * i]):
             n = params[j, c, 3 + 3 * i]
             lb = math.log(b)
             e = n * lb
@@ -247,15 +249,13 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
 
 
 @njit(cache=True, fastmath=False)
-def _width_terms_one(params, scaled, exponents, sel, offsets, u, v, r, mat, factor_lo, factor_hi, li, out, probed):
-    """:func:`_width_terms_kernel` for the one lumitexel ``sel[li]``."""
+def _width_terms_one(params, scaled, exponents, negligible, sel, offsets, u, v, r, mat, factor_lo, factor_hi, li,
+                     out, probed, bb, gg, fixed, q):
+    """:func:`_width_terms_kernel` for the one lumitexel ``sel[li]``; ``bb, gg, fixed (W,)`` and
+    ``q (W, 3)`` are work arrays (overwritten)."""
     n_cand = params.shape[0]
     n_widths = exponents.shape[1]
     k_lobes = (params.shape[2] - 1) // 3
-    bb = np.zeros(n_widths)
-    gg = np.zeros(n_widths)
-    fixed = np.zeros(n_widths)
-    q = np.zeros((n_widths, 3))
     lum = sel[li]
     a, b = offsets[lum], offsets[lum + 1]
     for k in range(n_cand):
@@ -280,7 +280,7 @@ def _width_terms_one(params, scaled, exponents, sel, offsets, u, v, r, mat, fact
             for c in range(3):
                 for i in range(k_lobes):
                     base = params[k, c, 1 + 3 * i] * dxy + params[k, c, 2 + 3 * i] * dz
-                    if base <= 0.0:
+                    if base <= negligible[k, c, i]:  # every width's lobe value below e^-60 here
                         continue
                     log_base = math.log(base)  # one log for every width
                     for w in range(widths):
@@ -320,7 +320,8 @@ def _width_terms_one(params, scaled, exponents, sel, offsets, u, v, r, mat, fact
 
 
 @njit(parallel=prange_only(), cache=True, fastmath=False)
-def _width_terms_kernel(params, scaled, exponents, sel, offsets, u, v, r, mat, factor_lo, factor_hi, out, probed):
+def _width_terms_kernel(params, scaled, exponents, negligible, sel, offsets, u, v, r, mat, factor_lo, factor_hi, out,
+                        probed):
     """Free-diffuse errors and lobe evidence of every (lumitexel, BRDF) in one pass over the samples.
 
     out[li, k]: the summed Delta^T M Delta of lumitexel sel[li] under BRDF k with its diffuse
@@ -329,9 +330,15 @@ def _width_terms_kernel(params, scaled, exponents, sel, offsets, u, v, r, mat, f
     BRDF's own (only width 0 where ``scaled[k]`` is false); censored samples count one-sided at
     factor 1. probed[li, k]: some sample's lobe value (summed over channels and lobes, own
     widths) is at least k's diffuse value. The lobe base's log is shared by the widths (one
-    log and W exps per lobe, where a pass per width took W of each)."""
-    for li in prange(sel.shape[0]):
-        _width_terms_one(params, scaled, exponents, sel, offsets, u, v, r, mat, factor_lo, factor_hi, li, out, probed)
+    log and W exps per lobe, where a pass per width took W of each); a base at or below
+    ``negligible[k, c, i]`` (:func:`negligible_bases`) skips both."""
+    n_sel, n_widths = sel.shape[0], exponents.shape[1]
+    nb = min(_WORK_BLOCKS, max(n_sel, 1))
+    for blk in prange(nb):  # work arrays per block, not per lumitexel
+        bb, gg, fixed, q = np.zeros(n_widths), np.zeros(n_widths), np.zeros(n_widths), np.zeros((n_widths, 3))
+        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
+            _width_terms_one(params, scaled, exponents, negligible, sel, offsets, u, v, r, mat, factor_lo, factor_hi,
+                             li, out, probed, bb, gg, fixed, q)
 
 
 @njit(cache=True, fastmath=False)
@@ -387,6 +394,24 @@ def _gn_kernel(params, sel, offsets, u, v, r, mat):
 
 
 # --------------------------------------------------------------------------- python wrappers
+def release_pages(a) -> bool:
+    """Drop the pages of a memory-mapped ``a`` (``np.load(..., mmap_mode="r")``, or a view of
+    one) from this process's resident memory; they stay in the page cache, and reading ``a``
+    again maps them back in. For an input the caller still holds but the fit no longer reads
+    (the lumitexels' ``r`` once copied with its censoring column: 0.7 GB at 2048^2). Returns
+    whether there was a mapping to release (an in-memory array: nothing done)."""
+    while isinstance(a, np.ndarray) and not isinstance(a, np.memmap):
+        a = a.base
+    handle = getattr(a, "_mmap", None) if isinstance(a, np.memmap) else None
+    if handle is None or not hasattr(handle, "madvise"):
+        return False
+    try:
+        handle.madvise(mmap.MADV_DONTNEED)
+    except (OSError, ValueError):  # a closed map, or a platform without it: keep the pages
+        return False
+    return True
+
+
 def readonly(a: np.ndarray) -> np.ndarray:
     """A read-only view of ``a`` (no copy): how the kernels take the sample data.
 
@@ -515,6 +540,26 @@ def lumitexel_errors(params, offsets, u, v, r, sel=None, intensity_weight=DEFAUL
     return _per_lumitexel(_lumitexel_error_kernel, params, offsets, u, v, r, sel, intensity_weight, chunk)
 
 
+def own_errors(params, assignment, offsets, u, v, r, intensity_weight=DEFAULT_INTENSITY_WEIGHT) -> np.ndarray:
+    """:func:`lumitexel_errors` of every lumitexel under its own BRDF only, ``params[assignment]``.
+
+    Parameters
+    ----------
+    params : (C, 3, P); assignment : (L,) int, the BRDF of each lumitexel.
+
+    Returns
+    -------
+    (L,) float32, the same values as ``lumitexel_errors(params, ...)[arange(L), assignment]``
+    at 1/C of the work.
+    """
+    assignment = np.asarray(assignment)
+    out = np.zeros(len(assignment), np.float32)
+    for k in np.unique(assignment):
+        rows = np.flatnonzero(assignment == k)
+        out[rows] = lumitexel_errors(np.asarray(params)[k], offsets, u, v, r, rows, intensity_weight)[:, 0]
+    return out
+
+
 def _per_lumitexel(kernel, params, offsets, u, v, r, sel, intensity_weight, chunk, *extra):
     """Run a per-(lumitexel, BRDF) error ``kernel(p, sel, offsets, u, v, r, mat, *extra, out)``
     over ``sel`` in chunks (they bound the float32 output; the kernel streams the samples)."""
@@ -578,9 +623,18 @@ def width_terms(params, offsets, u, v, r, lo: float, hi: float, width_scales=(1.
     total = np.zeros((len(sel), len(p)))
     probed = np.zeros((len(sel), len(p)), np.bool_)
     with threads_for(sample_count(offsets, sel) * len(p)):
-        _width_terms_kernel(p, scaled, np.ascontiguousarray(exponents), sel, offsets, u, v, r,
-                            error_matrix(intensity_weight), float(lo), float(hi), total, probed)
+        _width_terms_kernel(p, scaled, np.ascontiguousarray(exponents), negligible_bases(exponents, scaled), sel,
+                            offsets, u, v, r, error_matrix(intensity_weight), float(lo), float(hi), total, probed)
     return total, probed
+
+
+def negligible_bases(exponents, scaled) -> np.ndarray:
+    """``(C, 3, K)`` float64: the lobe base ``C_xy dxy + C_z dz`` at and below which every width of
+    lobe ``(k, c, i)`` in ``exponents (C, W, 3, K)`` is below ``exp(lafortune.NEGLIGIBLE_LOG)`` (the widest
+    width decides; only the own width where ``scaled[k]`` is false). Most samples of a sharp lobe
+    are there: the labels' data terms took 47 % of the labels at 2048² before this."""
+    widest = np.where(np.asarray(scaled)[:, None, None], exponents.min(axis=1), exponents[:, 0])
+    return np.exp(lf.NEGLIGIBLE_LOG / np.maximum(widest, 1e-300))
 
 
 def parameter_covariance(params, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT):

@@ -261,7 +261,11 @@ class MaterialFit:
     labels_kept: bool | None = None
     """Coherent labels: whether they replaced the clusters (None: not tried)."""
     labels_heldout_gain: float | None = None
-    """Coherent labels: relative decrease of the held-out shots' error against the clusters."""
+    """Coherent labels: relative decrease of the held-out shots' error against the clusters (on
+    the thinned copy when they were rejected there, see ``labels_screened_on``)."""
+    labels_screened_on: int = 0
+    """Coherent labels: lumitexels of the thinned copy they were first tried on (an object of
+    more than ``materials.LABELS_SCREENED_ABOVE``); 0 when the whole object was the only run."""
     peak_capped_texels: float = 0.0
     """Fraction of lumitexels whose lobes :func:`plausibility.cap_peaks` scaled down."""
     projected: list = field(default_factory=list)
@@ -383,7 +387,10 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     report = progress or (lambda step, frac: None)
     offsets = ft._offsets(offsets)
     start = time.perf_counter()
+    given_r = r
     u, v, r = ft._arrays(u, v, ft.with_censored(r, censored))
+    if not np.may_share_memory(r, given_r):
+        ft.release_pages(given_r)  # copied with the censoring column: the mapped pages are not read again
     n_lum = len(offsets) - 1
     counts = np.diff(offsets)
     n_samples = ft.uncensored_count(offsets, r)  # the RMS figures are over uncensored samples
@@ -392,11 +399,15 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     k_cluster = 1 if cfg.lobes == "auto" else int(cfg.lobes)  # lobes of the clustering
     split_memo = []
 
-    def shot_split():
-        """(kept, held-out) samples, every ``cluster_folds``-th shot held out; built once for
-        the automatic |M| and the labels' check, or None without shots."""
+    def shot_split(rows=None):
+        """(kept, held-out) samples, every ``cluster_folds``-th shot held out, or None without
+        shots: of every lumitexel (built once, for the automatic |M| and the labels' and the
+        projection's checks) or of the lumitexels ``rows`` (their samples only, not kept)."""
+        usable = sample_shot is not None and cfg.cluster_folds > 1
+        if rows is not None:
+            shots = np.asarray(sample_shot)[ft.sample_rows(offsets, rows)] if usable else None
+            return ft.split_by_shot(*sp.gather_samples(offsets, u, v, r, rows), shots, cfg.cluster_folds) if usable else None
         if not split_memo:
-            usable = sample_shot is not None and cfg.cluster_folds > 1
             split_memo.append(ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds) if usable else None)
         return split_memo[0]
 
@@ -436,7 +447,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     if cfg.coherent_labels and position is not None and params.shape[0] > 0 and lobes:
         t = time.perf_counter()
         report("labels", 0.0)
-        params, cluster, label_figures = _coherent(params, cluster, offsets, u, v, r, position, shot_split(),
+        params, cluster, label_figures = _coherent(params, cluster, offsets, u, v, r, position, shot_split,
                                                    lobes, cfg, lambda f: report("labels", f))
         timings["labels"] = time.perf_counter() - t
     else:
@@ -507,6 +518,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         clusters_from_kept_shots=from_kept_shots,
         energy_scaled_texels=float(energy.get("scaled_texels", 0.0)), peak_capped_texels=float(peak_capped),
         labels_kept=label_figures.get("labels_kept"), labels_heldout_gain=label_figures.get("labels_heldout_gain"),
+        labels_screened_on=int(label_figures.get("labels_screened_on", 0)),
         projected=[bool(x) for x in projected])
 
 
@@ -593,7 +605,17 @@ def _assigned_sse_total(params, offsets, u, v, r, intensity_weight) -> float:
     return float((ft.lumitexel_errors(params, offsets, u, v, r, None, intensity_weight).min(axis=1) * counts).sum())
 
 
-def _coherent(params, cluster, offsets, u, v, r, position, split, lobes, cfg: MaterialFitConfig, progress):
+#: Above this many lumitexels, coherent labels are first tried on a random thinned copy of this
+#: many (:func:`surface_projection.thinned_lumitexels`): if those do not predict the held-out
+#: shots better, the whole object's labels are not computed (issue 19: on the 24 x 2048^2
+#: object they took 117 s to be rejected). The surface graph of the copy joins farther
+#: neighbours, and every weight of the cut is relative to the data terms (:func:`labels.potts_weight`):
+#: the same object at a lower resolution. Objects up to this size (every shared capture) take
+#: the one whole-object run.
+LABELS_SCREENED_ABOVE = 1 << 20
+
+
+def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cfg: MaterialFitConfig, progress):
     """Coherent labels (:mod:`labels`) from the clusters and their lobe-free twins, kept only
     if they predict held-out shots better than the clusters do.
 
@@ -604,44 +626,66 @@ def _coherent(params, cluster, offsets, u, v, r, position, split, lobes, cfg: Ma
     error by ``validation_margin`` (the rule automatic |M| follows), else the clusters stay. A
     capture with one material and no twin (the DiLiGenT ball) so keeps its one cluster unless
     a second material really predicts better. Every label's BRDF is then refitted on all its
-    lumitexels' samples like the clusters' (``final_evals``).
+    lumitexels' samples like the clusters' (``final_evals``). An object of more than
+    :data:`LABELS_SCREENED_ABOVE` lumitexels must first pass the same check on a thinned copy.
+    ``shot_split(rows=None)`` gives the kept and held-out samples of every lumitexel or of
+    ``rows`` (None without shots).
 
     Returns
     -------
     params : (C', 3, P) float64; cluster : (L,) int32; figures : dict (``labels_kept``,
-        ``labels_heldout_gain``: relative held-out error decrease, None without shots).
+        ``labels_heldout_gain``: relative held-out error decrease, None without shots;
+        ``labels_screened_on``: lumitexels of the thinned copy, 0 when none was used).
     """
+    screened_on = 0
+    rows = sp.thinned_lumitexels(len(cluster), LABELS_SCREENED_ABOVE, seed=cfg.seed)
+    thinned = None if rows is None else shot_split(rows)
+    if thinned is not None:
+        _, _, gain = _checked_labels(params, cluster[rows], position[rows], thinned, lobes, cfg,
+                                     lambda f: progress(0.25 * f))
+        screened_on = len(rows)
+        if not gain > cfg.validation_margin:
+            return params, cluster, {"labels_kept": False, "labels_heldout_gain": gain, "labels_screened_on": screened_on}
+        screen_progress = progress
+        progress = lambda f: screen_progress(0.25 + 0.75 * f)  # noqa: E731
+    split = shot_split()
+    data = split if split is not None else ((offsets, u, v, r), None)
+    label_params, labels, gain = _checked_labels(params, cluster, position, data, lobes, cfg, progress)
+    figures = {"labels_kept": gain is None or gain > cfg.validation_margin, "labels_heldout_gain": gain,
+               "labels_screened_on": screened_on}
+    if not figures["labels_kept"]:
+        return params, cluster, figures
+    refined = ft.refit_labels(offsets, u, v, r, label_params, labels, lobes, cfg.refit_size, cfg.final_evals,
+                              seed=cfg.seed + 301, intensity_weight=cfg.intensity_weight,
+                              revive_dead_lobes=cfg.revive_dead_lobes)  # the final refit, as for the clusters
+    return refined, labels.astype(np.int32), figures
+
+
+def _checked_labels(params, cluster, position, split, lobes, cfg: MaterialFitConfig, progress):
+    """Labels found on ``split[0]`` (kept shots) and their held-out gain on ``split[1]`` (None:
+    no held-out shots, no gain). Returns (label BRDFs, labels (L,), gain)."""
     candidates = np.concatenate([params, lf.without_lobes(params)])  # the matte twin of each
     twin_of = np.r_[np.full(len(params), -1), np.arange(len(params))]
-    data = split[0] if split is not None else (offsets, u, v, r)
+    data, held = split
     label_params, labels, _ = lb.coherent_labels(
         candidates, *data, position, cfg.label_smoothness, cfg.label_rounds, twin_of=twin_of,
         refit_size=cfg.refit_size, refit_evals=cfg.refit_evals, intensity_weight=cfg.intensity_weight,
         seed=cfg.seed, progress=progress, revive_dead_lobes=cfg.revive_dead_lobes)
-    gain = None
-    if split is not None:
-        held = split[1]
-        counts = np.diff(held[0]).astype(np.float64)
-        rows = np.arange(len(cluster))
+    if held is None:
+        return label_params, labels, None
+    counts = np.diff(held[0]).astype(np.float64)
 
-        def heldout_sse(brdfs, assignment):
-            return float((ft.lumitexel_errors(brdfs, *held, intensity_weight=cfg.intensity_weight)[rows, assignment]
-                          * counts).sum())
+    def heldout_sse(brdfs, assignment):
+        return float((ft.own_errors(brdfs, assignment, *held, cfg.intensity_weight) * counts).sum())
 
-        # both assignments from the kept shots only: the clusters' own assignment saw the
-        # held-out highlights (measured on twins: it then "predicts" them 5x better than labels
-        # of purity 0.99 do)
-        kept_counts = np.diff(data[0])
-        assigned = np.argmin(ft.lumitexel_errors(params, *data, intensity_weight=cfg.intensity_weight), axis=1)
-        assigned = np.where(kept_counts > 0, assigned, cluster)
-        before, after = heldout_sse(params, assigned), heldout_sse(label_params, labels)
-        gain = 1.0 - after / before if before > 0 else 0.0
-        if not gain > cfg.validation_margin:
-            return params, cluster, {"labels_kept": False, "labels_heldout_gain": gain}
-    refined = ft.refit_labels(offsets, u, v, r, label_params, labels, lobes, cfg.refit_size, cfg.final_evals,
-                              seed=cfg.seed + 301, intensity_weight=cfg.intensity_weight,
-                              revive_dead_lobes=cfg.revive_dead_lobes)  # the final refit, as for the clusters
-    return refined, labels.astype(np.int32), {"labels_kept": True, "labels_heldout_gain": gain}
+    # both assignments from the kept shots only: the clusters' own assignment saw the
+    # held-out highlights (measured on twins: it then "predicts" them 5x better than labels
+    # of purity 0.99 do)
+    kept_counts = np.diff(data[0])
+    assigned = np.argmin(ft.lumitexel_errors(params, *data, intensity_weight=cfg.intensity_weight), axis=1)
+    assigned = np.where(kept_counts > 0, assigned, cluster)
+    before, after = heldout_sse(params, assigned), heldout_sse(label_params, labels)
+    return label_params, labels, 1.0 - after / before if before > 0 else 0.0
 
 
 def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, split):
@@ -690,8 +734,9 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot
     group and chosen ridge of every cluster, and the validation's held-out RMS."""
     t = time.perf_counter()
     report("project", 0.0)
-    position = np.asarray(position, dtype=np.float64)
-    diagonal = float(np.linalg.norm(position.max(axis=0) - position.min(axis=0))) if len(position) else 1.0
+    position = np.asarray(position)  # float32 as stored: every use converts what it reads
+    diagonal = (float(np.linalg.norm(position.max(axis=0).astype(np.float64) - position.min(axis=0)))
+                if len(position) else 1.0)
     group = sp.material_groups(params)
     basis, nbasis, prior = sp.group_bases(params, group, cfg.lobe_width_delta, cfg.lobe_widths)
     ones = np.ones((len(cluster), 1), np.float32)

@@ -227,3 +227,23 @@ def test_distinct_lobes_tells_a_sharp_and_a_broad_lobe_from_one_lobe_split_in_tw
     assert ft.distinct_lobes(two(90.0, 20.0, weak=0.0))
     strongest = ft.strongest_lobe(two(90.0, 20.0, weak=0.5))
     assert strongest.shape == (3, 4) and np.all(strongest[:, 3] == 90.0)
+
+
+def test_own_errors_are_the_lumitexel_errors_of_the_assigned_brdf():
+    d = sy.make_lumitexels(3, width=20, height=20, samples=(3, 9), empty_fraction=0.1, seed=2)
+    params = d.material_params
+    assignment = np.random.default_rng(0).integers(0, 3, len(d.texel))
+    every = ft.lumitexel_errors(params, d.offsets, d.u, d.v, d.r)
+    own = ft.own_errors(params, assignment, d.offsets, d.u, d.v, d.r)
+    np.testing.assert_array_equal(own, every[np.arange(len(assignment)), assignment])
+    assert own.dtype == np.float32 and (own > 0).any()
+
+
+def test_released_pages_of_a_mapped_array_read_back_the_same(tmp_path):
+    data = np.random.default_rng(0).random((50000, 3)).astype(np.float32)
+    np.save(tmp_path / "r.npy", data)
+    mapped = np.load(tmp_path / "r.npy", mmap_mode="r")
+    assert float(mapped.sum()) == float(data.sum())
+    assert ft.release_pages(mapped[10:]) is True  # a view of the map: the map itself
+    np.testing.assert_array_equal(mapped, data)
+    assert ft.release_pages(data) is False  # in memory: nothing to release

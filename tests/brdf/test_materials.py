@@ -254,3 +254,28 @@ def test_surface_validation_of_a_large_object_runs_on_a_thinned_copy(monkeypatch
     assert set(thinned.pooling_ridge) <= set(cfg.surface_coarse_ridge)
     assert thinned.rms_projected <= 1.1 * full.rms_projected
     np.testing.assert_array_equal(thinned.cluster, full.cluster)  # only the projection saw the thinning
+
+
+def test_labels_of_a_large_object_are_first_tried_on_a_thinned_copy(monkeypatch):
+    # twins: the thinned copy's labels pay, so the whole object's are found and kept; one
+    # material: the thinned copy's do not, and the whole object's are never computed
+    from pipeline.brdf import labels as lb
+
+    sizes = []
+    real = lb.coherent_labels
+    monkeypatch.setattr(lb, "coherent_labels", lambda params, offsets, *a, **k: sizes.append(len(offsets) - 1)
+                        or real(params, offsets, *a, **k))
+    monkeypatch.setattr(mt, "LABELS_SCREENED_ABOVE", 1500)
+    base = dict(materials=None, subset_size=2000, refit_size=3000, projection="texture", pfa_iterations=0)
+    d, position, shot = _twins_with_shots(seed=5)
+    twins = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, mt.MaterialFitConfig(**base), position=position,
+                             sample_shot=shot)
+    assert sizes == [1500, 3600] and twins.labels_screened_on == 1500 and twins.labels_kept is True
+    assert _material_purity(twins.cluster, d.material).min() >= 0.95
+    from test_labels import ENAMEL
+
+    sizes.clear()
+    d, position, shot = _twins_with_shots(seed=6, materials=ENAMEL[None])
+    one = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, mt.MaterialFitConfig(**{**base, "materials": 1}),
+                           position=position, sample_shot=shot)
+    assert one.labels_kept is False and sizes == [1500] and one.labels_screened_on == 1500

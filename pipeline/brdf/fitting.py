@@ -142,7 +142,7 @@ def _jac_into(params, j, c, dxy, dz, uz, jac):
     jac[j, c, 0] = uz
     for i in range(k):
         b = params[j, c, 1 + 3 * i] * dxy + params[j, c, 2 + 3 * i] * dz
-        if b > 0.0 and not lf.negligible_lobe(b, params[j, c, 3 + 3 * i]):
+        if b > 0.0:
             n = params[j, c, 3 + 3 * i]
             lb = math.log(b)
             e = n * lb
@@ -630,11 +630,19 @@ def width_terms(params, offsets, u, v, r, lo: float, hi: float, width_scales=(1.
 
 def negligible_bases(exponents, scaled) -> np.ndarray:
     """``(C, 3, K)`` float64: the lobe base ``C_xy dxy + C_z dz`` at and below which every width of
-    lobe ``(k, c, i)`` in ``exponents (C, W, 3, K)`` is below ``exp(lafortune.NEGLIGIBLE_LOG)`` (the widest
+    lobe ``(k, c, i)`` in ``exponents (C, W, 3, K)`` is below ``exp(NEGLIGIBLE_LOG)`` (the widest
     width decides; only the own width where ``scaled[k]`` is false). Most samples of a sharp lobe
-    are there: the labels' data terms took 47 % of the labels at 2048² before this."""
+    are there: the labels' data terms took 47 % of the labels at 2048² before this. (The skip
+    is this kernel's own: it only sums lobe values. Taking them as 0 in every evaluation, the
+    fit's ``> 0`` tests of lobes, e.g. which BRDFs are lobe-free, changed on merl_gourd:
+    relighting 1.22 -> 1.44.)"""
     widest = np.where(np.asarray(scaled)[:, None, None], exponents.min(axis=1), exponents[:, 0])
-    return np.exp(lf.NEGLIGIBLE_LOG / np.maximum(widest, 1e-300))
+    return np.exp(NEGLIGIBLE_LOG / np.maximum(widest, 1e-300))
+
+
+#: A lobe value below ``exp(NEGLIGIBLE_LOG)`` (~1e-26) adds nothing a double can hold to a
+#: data term of a material that reflects light at all (:func:`negligible_bases`).
+NEGLIGIBLE_LOG = -60.0
 
 
 def parameter_covariance(params, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT):

@@ -24,10 +24,7 @@ Plausibility bounds (see :func:`lower_bounds`, :func:`upper_bounds`, :func:`lobe
 
 Evaluation is numba-compiled; params are promoted to float64 internally and the output dtype
 follows ``u``. Exponentiation goes through ``exp(N log b)`` with the exponent clamped at
-``_LOG_CLAMP`` so that an optimiser probing an infeasible point never produces inf/nan. A lobe
-value that is surely below ``exp(NEGLIGIBLE_LOG)`` (``N (b - 1) < NEGLIGIBLE_LOG``, since
-``log b <= b - 1``) is 0 without a log or an exp: most samples of a sharp lobe (measured: the
-fit's per-lumitexel errors 1.9x faster at 2048², the same float32 values).
+``_LOG_CLAMP`` so that an optimiser probing an infeasible point never produces inf/nan.
 """
 from __future__ import annotations
 
@@ -44,10 +41,6 @@ N_MIN = 1.0
 N_MAX = 10000.0
 LOBE_ENERGY_MAX = math.pi
 _LOG_CLAMP = 300.0  # exp(300) ~ 1e130: squares of it stay finite in float64
-#: A lobe value below ``exp(NEGLIGIBLE_LOG)`` (~1e-26) adds nothing a double can hold to the
-#: radiance of a material that reflects light at all: the kernels take it as 0 and skip its
-#: exp (and log where they can tell without it).
-NEGLIGIBLE_LOG = -60.0
 
 
 # --------------------------------------------------------------------------- layout helpers
@@ -183,18 +176,8 @@ def energy_constraint(params: np.ndarray, log_n: bool = True):
 
 # --------------------------------------------------------------------------- numba kernels
 @njit(cache=True, fastmath=False)
-def negligible_lobe(b, n) -> bool:
-    """Whether ``b^n`` (b > 0) is surely below ``exp(NEGLIGIBLE_LOG)``, by ``log b <= b - 1``: no
-    log or exp needed. Most samples of a sharp lobe are there (N = 10 000: every b < 0.994)."""
-    return n * (b - 1.0) < NEGLIGIBLE_LOG
-
-
-@njit(cache=True, fastmath=False)
 def _lobe_power(b, n):
-    """``b^n`` for b > 0 through exp(n log b), clamped to stay finite; 0 where it is negligible
-    (:func:`negligible_lobe`)."""
-    if negligible_lobe(b, n):
-        return 0.0
+    """``b^n`` for b > 0 through exp(n log b), clamped to stay finite."""
     e = n * math.log(b)
     if e > _LOG_CLAMP:
         e = _LOG_CLAMP

@@ -181,7 +181,7 @@ def test_shared_lobe_shapes_take_a_spike_no_sample_saw_out_of_a_channel():
     # normal incidence dwarfs red's, while at the samples it is ~0
     params = truth.copy()
     params[2, 1:] = [-0.9823, 1.00085, 1e4]
-    peak = lambda p: np.exp(p[:, 3] * np.log(np.maximum(lf.lobe_base(p)[:, 0], 1e-300)))  # 0: no lobe left
+    peak = lambda p: np.exp(p[:, 3] * np.log(lf.lobe_base(p)[:, 0]))
     assert peak(params)[2] > 50 * peak(params)[0]
     shared = pl.share_lobe_shapes(params, u, v, r)
     assert np.array_equal(shared[:2], params[:2])  # red and green kept

@@ -628,21 +628,22 @@ def width_terms(params, offsets, u, v, r, lo: float, hi: float, width_scales=(1.
     return total, probed
 
 
+#: A lobe value below ``exp(NEGLIGIBLE_LOG)`` (~1e-26) adds nothing a double can hold to a
+#: data term of a material that reflects light at all (:func:`negligible_bases`).
+NEGLIGIBLE_LOG = -60.0
+
+
 def negligible_bases(exponents, scaled) -> np.ndarray:
     """``(C, 3, K)`` float64: the lobe base ``C_xy dxy + C_z dz`` at and below which every width of
     lobe ``(k, c, i)`` in ``exponents (C, W, 3, K)`` is below ``exp(NEGLIGIBLE_LOG)`` (the widest
     width decides; only the own width where ``scaled[k]`` is false). Most samples of a sharp lobe
-    are there: the labels' data terms took 47 % of the labels at 2048² before this. (The skip
-    is this kernel's own: it only sums lobe values. Taking them as 0 in every evaluation, the
-    fit's ``> 0`` tests of lobes, e.g. which BRDFs are lobe-free, changed on merl_gourd:
-    relighting 1.22 -> 1.44.)"""
+    are there: the labels' data terms took 47 % of the labels at 2048² before this (the same
+    values on 1 M lumitexels there). The skip is this kernel's own: taking such values as 0 in
+    every evaluation (``lafortune``) was measured too and refused, as it changed merl_gourd's
+    fit (relighting 1.22 -> 1.44, |M| = 4 1.08 -> 1.38; not traced further: exact zeros meet
+    the fit's tests of lobes against 0) while speeding the per-lumitexel errors 1.9x."""
     widest = np.where(np.asarray(scaled)[:, None, None], exponents.min(axis=1), exponents[:, 0])
     return np.exp(NEGLIGIBLE_LOG / np.maximum(widest, 1e-300))
-
-
-#: A lobe value below ``exp(NEGLIGIBLE_LOG)`` (~1e-26) adds nothing a double can hold to a
-#: data term of a material that reflects light at all (:func:`negligible_bases`).
-NEGLIGIBLE_LOG = -60.0
 
 
 def parameter_covariance(params, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT):

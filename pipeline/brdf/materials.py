@@ -405,8 +405,10 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         projection's checks) or of the lumitexels ``rows`` (their samples only, not kept)."""
         usable = sample_shot is not None and cfg.cluster_folds > 1
         if rows is not None:
-            shots = np.asarray(sample_shot)[ft.sample_rows(offsets, rows)] if usable else None
-            return ft.split_by_shot(*sp.gather_samples(offsets, u, v, r, rows), shots, cfg.cluster_folds) if usable else None
+            if not usable:
+                return None
+            shots = np.asarray(sample_shot)[ft.sample_rows(offsets, rows)]
+            return ft.split_by_shot(*sp.gather_samples(offsets, u, v, r, rows), shots, cfg.cluster_folds)
         if not split_memo:
             split_memo.append(ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds) if usable else None)
         return split_memo[0]
@@ -646,11 +648,10 @@ def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cf
         screened_on = len(rows)
         if not gain > cfg.validation_margin:
             return params, cluster, {"labels_kept": False, "labels_heldout_gain": gain, "labels_screened_on": screened_on}
-        screen_progress = progress
-        progress = lambda f: screen_progress(0.25 + 0.75 * f)  # noqa: E731
+    whole_progress = progress if thinned is None else (lambda f: progress(0.25 + 0.75 * f))
     split = shot_split()
     data = split if split is not None else ((offsets, u, v, r), None)
-    label_params, labels, gain = _checked_labels(params, cluster, position, data, lobes, cfg, progress)
+    label_params, labels, gain = _checked_labels(params, cluster, position, data, lobes, cfg, whole_progress)
     figures = {"labels_kept": gain is None or gain > cfg.validation_margin, "labels_heldout_gain": gain,
                "labels_screened_on": screened_on}
     if not figures["labels_kept"]:

@@ -289,15 +289,15 @@ class SurfacePyramid:
 
         stack : (L, S) stacked normal equations per lumitexel.
         """
-        return [_sum_matrix(self.cluster, self.n_clusters) @ stack] + [
-            blur @ (_sum_matrix(voxel_of, blur.shape[0]) @ stack) for voxel_of, blur, _, _ in self.levels]
+        return self.pool_streamed([(np.arange(len(stack)), stack)])
 
     def pool_streamed(self, parts) -> list:
         """:meth:`pool` of equations given in parts: ``parts`` yields ``(rows (n,) int, stack
         (n, S))`` with every lumitexel in one part, so the whole ``(L, S)`` is never held."""
         sums = None
         for rows, stack in parts:
-            span = slice(int(rows[0]), int(rows[-1]) + 1)  # consecutive rows (_row_chunks)
+            start = int(rows[0]) if len(rows) else 0
+            span = slice(start, start + len(rows))  # consecutive rows (_row_chunks)
             part = [_sum_matrix(self.cluster[span], self.n_clusters) @ stack] + [
                 _sum_matrix(voxel_of[span], blur.shape[0]) @ stack for voxel_of, blur, _, _ in self.levels]
             sums = part if sums is None else [a + b for a, b in zip(sums, part)]
@@ -540,8 +540,10 @@ SOLVE_CHUNK = 1 << 18
 
 def _row_chunks(n: int, size: int | None = None):
     """Consecutive ``(m,)`` int64 row ranges of at most ``size`` (None: :data:`SOLVE_CHUNK`)
-    covering ``range(n)``."""
+    covering ``range(n)`` (one empty range for n = 0)."""
     size = SOLVE_CHUNK if size is None else int(size)
+    if n == 0:  # one empty chunk: the pooled sums of no lumitexel are zeros, not missing
+        yield np.zeros(0, np.int64)
     for start in range(0, n, size):
         yield np.arange(start, min(start + size, n), dtype=np.int64)
 
@@ -566,10 +568,7 @@ def _solve_in_chunks(basis, nbasis, cluster, offsets, u, v, r, intensity_weight,
                                        sel=rows)
         return equations if len(chunks) == 1 else (equations[0][rows], equations[1][rows])
 
-    if len(chunks) == 1:
-        pooled = pyramid.pool(pj.stack_normal_equations(*own_equations(chunks[0])))
-    else:
-        pooled = pyramid.pool_streamed((rows, pj.stack_normal_equations(*own_equations(rows))) for rows in chunks)
+    pooled = pyramid.pool_streamed((rows, pj.stack_normal_equations(*own_equations(rows))) for rows in chunks)
     level = {value: pyramid.level_weights(pooled, reference, nbasis, value, fixed_peak) for value in np.unique(ridge_l)}
     weights = np.zeros((n_lum, basis.shape[1]), np.float32)
     sse = np.zeros(n_lum)

@@ -61,9 +61,13 @@ _WORK_BLOCKS = 1024  # blocks of the per-lumitexel kernels that share work array
 
 
 #: below this many sample x BRDF evaluations a kernel runs on one thread: waking the worker
-#: threads costs ~1-100 ms on a loaded machine (measured 100x slower small fits on 2 busy
-#: cores), far more than the work itself
-PARALLEL_MIN_WORK = 200_000
+#: threads costs more than such work. Measured (issue 19) on the fit's objective with its
+#: gradient, 2 cores, OpenMP layer: idle, 2 threads take 0.76x the time of one at 1.7 k samples
+#: and 0.53x at 180 k; with both cores busy (two ``yes`` loops) 1.4x at 1.7 k, 1.0x at 27 k and
+#: 0.63-0.79x above 90 k. (It was 200 k: the demo's refits of 80-180 k samples then ran on one
+#: thread, 12.7 s against 6.9 s.) The thread count never changes a result: the parallel
+#: kernels sum fixed blocks in block order.
+PARALLEL_MIN_WORK = 20_000
 
 
 @contextmanager

@@ -245,3 +245,25 @@ def test_validation_rows_bound_every_group_and_repeat():
     per_group = np.bincount(group[rows], minlength=3)
     assert list(per_group) == [50, 400, 300]  # small groups whole, the large one capped
     assert np.array_equal(rows, sp.validation_rows(group, 3, limit=400, seed=0))  # same input, same rows
+
+
+def test_gaussian_voxel_matrix_is_the_dense_gaussian_within_three_sigma_of_each_group():
+    rng = np.random.default_rng(3)
+    centre = rng.uniform(0.0, 1.0, (300, 3))
+    group = rng.integers(0, 3, 300)
+    sigma = 0.08
+    matrix = sp.gaussian_voxel_matrix(centre, group, sigma)
+    distance = np.linalg.norm(centre[:, None] - centre[None], axis=2)
+    want = np.where((distance <= 3 * sigma) & (group[:, None] == group[None]),
+                    np.exp(-0.5 * (distance / sigma) ** 2), 0.0)
+    np.fill_diagonal(want, 2.0)  # the weight every default was chosen with (see the docstring)
+    assert matrix.has_canonical_format
+    np.testing.assert_allclose(matrix.toarray(), want, rtol=1e-12, atol=0)
+    assert matrix.nnz == np.count_nonzero(want)
+
+
+def test_sum_matrix_adds_each_lumitexel_into_its_voxel():
+    index = np.array([2, 0, 2, 1, 2])
+    values = np.arange(10.0).reshape(5, 2)
+    np.testing.assert_array_equal(sp._sum_matrix(index, 4) @ values,
+                                  [[2, 3], [6, 7], [0 + 4 + 8, 1 + 5 + 9], [0, 0]])

@@ -398,22 +398,72 @@ def _gn_kernel(params, sel, offsets, u, v, r, mat):
 
 
 # --------------------------------------------------------------------------- python wrappers
-def release_pages(a) -> bool:
+def _mapping(a):
+    """``(mmap, byte offset of a's first element in it)`` of a memory-mapped ``a``
+    (``np.load(..., mmap_mode="r")``, or a view of one); None for an array in memory."""
+    base = a
+    while isinstance(base, np.ndarray) and not isinstance(base, np.memmap):
+        base = base.base
+    handle = getattr(base, "_mmap", None) if isinstance(base, np.memmap) else None
+    if handle is None or not hasattr(handle, "madvise") or handle.closed:
+        return None
+    return handle, a.__array_interface__["data"][0] - np.frombuffer(handle, np.uint8).ctypes.data
+
+
+def release_pages(a, rows=None) -> bool:
     """Drop the pages of a memory-mapped ``a`` (``np.load(..., mmap_mode="r")``, or a view of
-    one) from this process's resident memory; they stay in the page cache, and reading ``a``
-    again maps them back in. For an input the caller still holds but the fit no longer reads
-    (the lumitexels' ``r`` once copied with its censoring column: 0.7 GB at 2048^2). Returns
-    whether there was a mapping to release (an in-memory array: nothing done)."""
-    while isinstance(a, np.ndarray) and not isinstance(a, np.memmap):
-        a = a.base
-    handle = getattr(a, "_mmap", None) if isinstance(a, np.memmap) else None
-    if handle is None or not hasattr(handle, "madvise"):
+    one) from this process's resident memory, all of them or those of ``rows = (start, stop)``
+    (whole pages: a row sharing one with them is mapped back in when read). They stay in the page
+    cache, and reading ``a`` again maps them back in (a minor fault, no disk). For an input the
+    fit no longer reads (the lumitexels' ``r`` once copied with its censoring column: 0.7 GB at
+    2048^2) and for the sample rows a pass has read (:func:`release_samples`). Returns whether
+    there was a mapping to release (an in-memory array: nothing done)."""
+    found = _mapping(a)
+    if found is None:
         return False
+    handle, offset = found
     try:
-        handle.madvise(mmap.MADV_DONTNEED)
-    except (OSError, ValueError):  # a closed map, or a platform without it: keep the pages
+        if rows is None:
+            handle.madvise(mmap.MADV_DONTNEED)
+        else:
+            row_bytes = a.strides[0] if a.ndim else a.itemsize
+            lo = (offset + int(rows[0]) * row_bytes) // mmap.PAGESIZE * mmap.PAGESIZE
+            hi = min(-(-(offset + int(rows[1]) * row_bytes) // mmap.PAGESIZE) * mmap.PAGESIZE, len(handle))
+            if hi > lo:
+                handle.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+    except (OSError, ValueError):  # a platform without it: keep the pages
         return False
     return True
+
+
+def release_samples(offsets, sel, *arrays) -> None:
+    """After a pass that read the samples of the lumitexels ``sel`` (None = all) once:
+    drop those sample rows of every memory-mapped array in ``arrays`` from the resident set
+    (:func:`release_pages`). The fit's passes over every sample then hold one chunk of the mapped
+    lumitexel arrays in memory, not all of them (issue 19: 2.4 GB of the 2048^2 fit's peak
+    were mapped sample pages that no step read again before the next pass)."""
+    if sel is not None and len(sel) == 0:
+        return
+    first, last = (0, len(offsets) - 2) if sel is None else (int(np.min(sel)), int(np.max(sel)))
+    rows = (int(offsets[first]), int(offsets[last + 1]))
+    for a in arrays:
+        release_pages(a, rows)
+
+
+#: Lumitexels of one piece of a pass over the samples (:func:`sample_passes`): ~2 M samples, so
+#: ~80 MB of mapped sample pages resident at a time.
+PASS_CHUNK = 1 << 18
+
+
+def sample_passes(offsets, sel, *arrays, size: int = PASS_CHUNK):
+    """Consecutive slices of ``sel (n,)`` of at most ``size``, for a kernel whose output is per
+    lumitexel and that reads each one's samples once: after each slice has been used, the
+    mapped sample rows of ``arrays`` it read are released (:func:`release_samples`), so the pass
+    holds one slice of them resident, not the whole object. Nothing for ``n = 0``."""
+    for lo in range(0, len(sel), size):
+        piece = slice(lo, min(lo + size, len(sel)))
+        yield piece
+        release_samples(offsets, sel[piece], *arrays)
 
 
 def readonly(a: np.ndarray) -> np.ndarray:
@@ -577,6 +627,7 @@ def _per_lumitexel(kernel, params, offsets, u, v, r, sel, intensity_weight, chun
     with threads_for(sample_count(offsets, sel) * p.shape[0]):
         for a in range(0, len(sel), chunk):
             kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, *extra, out[a:a + chunk])
+            release_samples(offsets, sel[a:a + chunk], u, v, r)
     return out
 
 
@@ -626,9 +677,11 @@ def width_terms(params, offsets, u, v, r, lo: float, hi: float, width_scales=(1.
     scaled = np.ones(len(p), np.bool_) if scaled is None else np.ascontiguousarray(scaled, np.bool_)
     total = np.zeros((len(sel), len(p)))
     probed = np.zeros((len(sel), len(p)), np.bool_)
+    exponents, negligible = np.ascontiguousarray(exponents), negligible_bases(exponents, scaled)
     with threads_for(sample_count(offsets, sel) * len(p)):
-        _width_terms_kernel(p, scaled, np.ascontiguousarray(exponents), negligible_bases(exponents, scaled), sel,
-                            offsets, u, v, r, error_matrix(intensity_weight), float(lo), float(hi), total, probed)
+        for piece in sample_passes(offsets, sel, u, v, r):
+            _width_terms_kernel(p, scaled, exponents, negligible, sel[piece], offsets, u, v, r,
+                                error_matrix(intensity_weight), float(lo), float(hi), total[piece], probed[piece])
     return total, probed
 
 
@@ -1089,7 +1142,8 @@ def highlight_score(offsets, u, v, sel=None, exponent: float = 20.0) -> np.ndarr
     u, v, _ = _arrays(u, v, v)
     out = np.empty(len(sel))
     with threads_for(sample_count(offsets, sel)):
-        _highlight_score(sel, offsets, u, v, float(exponent), out)
+        for piece in sample_passes(offsets, sel, u, v):
+            _highlight_score(sel[piece], offsets, u, v, float(exponent), out[piece])
     return out
 
 
@@ -1172,11 +1226,13 @@ def assigned_sse(basis, weights, cluster, offsets, u, v, r, sel=None, intensity_
     sel = _sel(offsets, sel)
     u, v, r = _arrays(u, v, r)
     out = np.empty(len(sel))
+    basis = np.ascontiguousarray(basis, dtype=np.float64)
+    weights = np.ascontiguousarray(weights, dtype=np.float32)
+    cluster = np.ascontiguousarray(cluster, dtype=np.int32)
     with threads_for(sample_count(offsets, sel) * np.shape(basis)[1]):
-        _assigned_kernel(np.ascontiguousarray(basis, dtype=np.float64),
-                         np.ascontiguousarray(weights, dtype=np.float32),
-                         np.ascontiguousarray(cluster, dtype=np.int32), sel, offsets, u, v, r,
-                         error_matrix(intensity_weight), out)
+        for piece in sample_passes(offsets, sel, u, v, r):
+            _assigned_kernel(basis, weights[piece], cluster[piece], sel[piece], offsets, u, v, r,
+                             error_matrix(intensity_weight), out[piece])
     return out
 
 

@@ -106,7 +106,7 @@ def surface_graph(position: np.ndarray, neighbours: int = 6) -> tuple[np.ndarray
     tree = cKDTree(position)
     keys, lengths = [], []
     for start in range(0, count, GRAPH_CHUNK):  # the query's (n, k+1) tables, a chunk at a time
-        distance, index = tree.query(position[start:start + GRAPH_CHUNK], k + 1)
+        distance, index = tree.query(position[start:start + GRAPH_CHUNK], k + 1, workers=-1)
         first = np.repeat(np.arange(start, start + len(index)), k)
         second = index[:, 1:].ravel()
         # one int64 key per pair: np.unique on rows (axis=0) sorts a structured view, ~5x slower

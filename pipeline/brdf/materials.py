@@ -336,6 +336,15 @@ def nearest_measured(position, counts):
     return empty, measured[nearest]
 
 
+def _release_mapped(*arrays):
+    """Drop the pages of the memory-mapped inputs among ``arrays`` from the resident set once a
+    step that read them all over is done (:func:`fitting.release_pages`; the passes over every
+    sample release theirs as they go): the fit holds its own arrays, not the lumitexels'."""
+    for a in arrays:
+        if a is not None:
+            ft.release_pages(a)
+
+
 def _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill=None):
     err = ft.lumitexel_errors(params, offsets, u, v, r, None, cfg.intensity_weight)
     cluster = np.argmin(err, axis=1).astype(np.int32)
@@ -429,6 +438,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         clus, held_out_clusters, alternative = _cluster(offsets, u, v, r, sel, k_cluster, cfg, report,
                                                         shot_split() if cfg.materials is None else None)
     from_kept_shots = None if held_out_clusters is None else False
+    _release_mapped(u, v, r, sample_shot)  # the subset fits read pages all over the samples
     timings["cluster"] = time.perf_counter() - t
 
     if alternative is not None:
@@ -451,6 +461,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         report("labels", 0.0)
         params, cluster, label_figures = _coherent(params, cluster, offsets, u, v, r, position, shot_split,
                                                    lobes, cfg, lambda f: report("labels", f))
+        _release_mapped(u, v, r, sample_shot)
         timings["labels"] = time.perf_counter() - t
     else:
         label_figures = {}
@@ -458,6 +469,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
     if cfg.shared_lobe_shape and lobes:  # before the bases are built from them
         t = time.perf_counter()
         params = _share_lobe_shapes(params, cluster, offsets, u, v, r, cfg)
+        _release_mapped(u, v, r)
         timings["lobe_shapes"] = time.perf_counter() - t
 
     mode = cfg.projection
@@ -594,6 +606,7 @@ def _refit_clusters(params, offsets, u, v, r, counts, texel, cfg: MaterialFitCon
             if fit2.error < (1.0 - cfg.lobe_margin) * fit1.error and ft.distinct_lobes(fit2.params):
                 best = fit2.params
         refined.append(best)
+        _release_mapped(u, v, r)  # the members' samples lie on pages all over the arrays
     lobes = max(lf.lobe_count(p) for p in refined)
     params = np.stack([_pad_lobes(p, lobes) for p in refined])
     cluster = _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill)
@@ -758,6 +771,7 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot
     if thinned is not None:  # a large object: validation and safeguard on a thinned copy
         sub_offsets, sub_u, sub_v, sub_r = sp.gather_samples(offsets, u, v, r, thinned)
         sub_shot = np.asarray(sample_shot)[ft.sample_rows(ft._offsets(offsets), thinned)]
+        ft.release_pages(sample_shot)  # a mapped input: read once here
         sub_n = ft.uncensored_count(sub_offsets, sub_r)
         sub_rms, _ = _rms(params[:, None], ones[thinned], cluster[thinned], sub_offsets, sub_u, sub_v, sub_r, sub_n)
         limit = SURFACE_REJECT_FACTOR * sub_rms

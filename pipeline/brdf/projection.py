@@ -423,8 +423,9 @@ def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
     with ft.threads_for(ft.sample_count(offsets, sel) * bmax):
         reference = (_slot_zero_reference(basis.shape[0], bmax) if reference is None
                      else np.ascontiguousarray(reference, dtype=np.float64))
-        _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r,
-                                 ft.error_matrix(intensity_weight), reference, ata, atb)
+        for piece in ft.sample_passes(offsets, sel, u, v, r):
+            _normal_equations_kernel(basis, nbasis, cluster[piece], sel[piece], offsets, u, v, r,
+                                     ft.error_matrix(intensity_weight), reference, ata[piece], atb[piece])
     return ata, atb
 
 
@@ -434,7 +435,9 @@ def lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights, sel=None) -
     sel = ft._sel(offsets, sel)
     sse = np.zeros((len(sel), 2))
     with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
-        _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, np.ascontiguousarray(weights), sse)
+        weights = np.ascontiguousarray(weights)
+        for piece in ft.sample_passes(offsets, sel, u, v, r):
+            _sse_kernel(basis, nbasis, cluster[piece], sel[piece], offsets, u, v, r, weights[piece], sse[piece])
     return sse
 
 

@@ -236,7 +236,7 @@ def interpolation_matrix(centre, voxel_group, points, point_group, voxel: float,
         vox = np.flatnonzero(voxel_group == g)
         pts = np.flatnonzero(point_group == g)
         kk = min(k, len(vox))
-        dist, idx = cKDTree(centre[vox]).query(points[pts], k=kk)
+        dist, idx = cKDTree(centre[vox]).query(points[pts], k=kk, workers=-1)  # every core: the same answers
         dist, idx = dist.reshape(len(pts), kk), idx.reshape(len(pts), kk)
         w = np.exp(-0.5 * (dist / voxel) ** 2) + 1e-300
         rows.append(np.repeat(pts, kk))
@@ -506,7 +506,6 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     nbasis = np.ascontiguousarray(nbasis, np.int64)
     cluster = np.ascontiguousarray(cluster, np.int32)
     offsets = ft._offsets(offsets)
-    prior_l = np.ascontiguousarray(np.asarray(prior, np.float64)[cluster])  # (L, B)
     group_l = np.asarray(group, np.int64)[cluster]
     n_groups = int(np.max(group)) + 1
     candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
@@ -521,9 +520,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     def weights_for(pooled_, ata_, atb_, value, rows=None):
         """Weights of every lumitexel (or of ``rows``, whose ``ata_``/``atb_`` these are)."""
         target = pyramid.targets(pooled_, cluster_prior, nbasis, value, fixed_peak, rows)
-        if rows is None:
-            return _own_solve(ata_, atb_, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak)
-        return _own_solve(ata_, atb_, cluster[rows], nbasis, target, prior_l[rows], fine_ridge, fixed_peak)
+        mine = cluster if rows is None else cluster[rows]
+        return _own_solve(ata_, atb_, mine, nbasis, target, cluster_prior[mine], fine_ridge, fixed_peak)
 
     # without shots to validate on (or a group the folds say nothing about): the candidate
     # nearest the projection's usual ridge
@@ -547,7 +545,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     if heldout_limit is not None and heldout_sse is not None and heldout_sse > heldout_limit:
         return None, None, chosen, heldout_sse
     weights, sse = _solve_in_chunks(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, cluster_prior,
-                                    pyramid, chosen[group_l], prior_l, fine_ridge, fixed_peak,
+                                    pyramid, chosen[group_l], fine_ridge, fixed_peak,
                                     None if ata is None else (ata, atb))
     return weights, sse, chosen, heldout_sse
 
@@ -568,7 +566,7 @@ def _row_chunks(n: int, size: int | None = None):
 
 
 def _solve_in_chunks(basis, nbasis, cluster, offsets, u, v, r, intensity_weight, reference, pyramid, ridge_l,
-                     prior_l, fine_ridge, fixed_peak, equations=None):
+                     fine_ridge, fixed_peak, equations=None):
     """:func:`project_surface`'s weights and SSE of every lumitexel, ``(L, B)`` float32 and
     ``(L,)`` float64, in chunks of :data:`SOLVE_CHUNK` lumitexels.
 
@@ -599,8 +597,8 @@ def _solve_in_chunks(basis, nbasis, cluster, offsets, u, v, r, intensity_weight,
             if len(mine) == 0:
                 continue
             at = rows[mine]
-            chunk[mine] = _own_solve(ata[mine], atb[mine], cluster[at], nbasis, pyramid.at(solves, at), prior_l[at],
-                                     fine_ridge, fixed_peak)
+            chunk[mine] = _own_solve(ata[mine], atb[mine], cluster[at], nbasis, pyramid.at(solves, at),
+                                     reference[cluster[at]], fine_ridge, fixed_peak)
         weights[rows] = chunk
         sse[rows] = pj.lumitexel_sse(basis, nbasis, cluster[rows], offsets, u, v, r, chunk, sel=rows)[:, 0]
     return weights, sse
@@ -651,7 +649,9 @@ def gather_samples(offsets, u, v, r, rows):
     counts = offsets[rows + 1] - offsets[rows]
     take = ft.sample_rows(offsets, rows)
     sub_offsets = ft._offsets(np.concatenate([[0], np.cumsum(counts)]))
-    return (sub_offsets, *ft._arrays(u[take], v[take], r[take]))
+    copies = ft._arrays(u[take], v[take], r[take])
+    ft.release_samples(offsets, rows, u, v, r)
+    return (sub_offsets, *copies)
 
 
 def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds, intensity_weight,

@@ -426,7 +426,7 @@ def release_pages(a, rows=None) -> bool:
         if rows is None:
             handle.madvise(mmap.MADV_DONTNEED)
         else:
-            row_bytes = a.strides[0] if a.ndim else a.itemsize
+            row_bytes = a.strides[0]
             lo = (offset + int(rows[0]) * row_bytes) // mmap.PAGESIZE * mmap.PAGESIZE
             hi = min(-(-(offset + int(rows[1]) * row_bytes) // mmap.PAGESIZE) * mmap.PAGESIZE, len(handle))
             if hi > lo:
@@ -625,9 +625,8 @@ def _per_lumitexel(kernel, params, offsets, u, v, r, sel, intensity_weight, chun
     mat = error_matrix(intensity_weight)
     out = np.empty((len(sel), p.shape[0]), dtype=np.float32)
     with threads_for(sample_count(offsets, sel) * p.shape[0]):
-        for a in range(0, len(sel), chunk):
-            kernel(p, sel[a:a + chunk], offsets, u, v, r, mat, *extra, out[a:a + chunk])
-            release_samples(offsets, sel[a:a + chunk], u, v, r)
+        for piece in sample_passes(offsets, sel, u, v, r, size=chunk):
+            kernel(p, sel[piece], offsets, u, v, r, mat, *extra, out[piece])
     return out
 
 

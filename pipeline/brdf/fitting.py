@@ -399,12 +399,15 @@ def _gn_kernel(params, sel, offsets, u, v, r, mat):
 
 # --------------------------------------------------------------------------- python wrappers
 def _mapping(a):
-    """``(mmap, byte offset of a's first element in it)`` of a memory-mapped ``a``
-    (``np.load(..., mmap_mode="r")``, or a view of one); None for an array in memory."""
+    """``(mmap, byte offset of a's first element in it)`` of a read-only memory-mapped ``a``
+    (``np.load(..., mmap_mode="r")``, or a view of one); None for an array in memory or a map
+    that may hold writes (``mmap_mode="c"``: dropping its pages would drop them)."""
     base = a
     while isinstance(base, np.ndarray) and not isinstance(base, np.memmap):
         base = base.base
-    handle = getattr(base, "_mmap", None) if isinstance(base, np.memmap) else None
+    if not isinstance(base, np.memmap) or getattr(base, "mode", None) != "r":
+        return None
+    handle = getattr(base, "_mmap", None)
     if handle is None or not hasattr(handle, "madvise") or handle.closed:
         return None
     return handle, a.__array_interface__["data"][0] - np.frombuffer(handle, np.uint8).ctypes.data

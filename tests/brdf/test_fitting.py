@@ -248,6 +248,10 @@ def test_released_pages_of_a_mapped_array_read_back_the_same(tmp_path):
     assert ft.release_pages(mapped[10:]) is True  # a view of the map: the map itself
     np.testing.assert_array_equal(mapped, data)
     assert ft.release_pages(data) is False  # in memory: nothing to release
+    written = np.load(tmp_path / "r.npy", mmap_mode="c")  # copy-on-write: its writes live in its pages
+    written[0] = 7.0
+    assert ft.release_pages(written) is False
+    assert (written[0] == 7.0).all()
 
 
 def _resident_file_mb() -> float:

@@ -201,7 +201,9 @@ def gaussian_voxel_matrix(centre, voxel_group, sigma: float) -> sparse.csr_matri
 
     (The diagonal: this was first built from ``cKDTree.sparse_distance_matrix``, which keeps a
     voxel's zero distance to itself, and the identity was added on top; every default was chosen
-    with that weight. The pairs now come from ``query_pairs`` and the matrix is assembled
+    with that weight, and a diagonal of 1 measured no better: relighting blob 0.0777 -> 0.0778
+    (|M| = 3: 0.0771 -> 0.0772), gourd 0.4184 -> 0.4188 (|M| = 4: 0.8284 -> 0.8287), the ball and
+    merl_gourd unchanged. The pairs now come from ``query_pairs`` and the matrix is assembled
     directly: the same bits at half the time, 1.4 of 2.5 s on the demo's pyramid.)
     """
     rows, cols, vals = [], [], []

@@ -336,6 +336,15 @@ def nearest_measured(position, counts):
     return empty, measured[nearest]
 
 
+def _shots_of(offsets, sample_shot, rows) -> np.ndarray:
+    """The shots of the samples of the lumitexels ``rows`` (a copy, in the order of
+    :func:`surface_projection.gather_samples`), the mapped input's pages then released as
+    ``gather_samples`` releases the samples'."""
+    shots = np.asarray(sample_shot)[ft.sample_rows(ft._offsets(offsets), rows)]
+    ft.release_pages(sample_shot)
+    return shots
+
+
 def _release_mapped(*arrays):
     """Drop the pages of the memory-mapped inputs among ``arrays`` from the resident set once a
     step that read them all over is done (:func:`fitting.release_pages`; the passes over every
@@ -416,8 +425,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         if rows is not None:
             if not usable:
                 return None
-            shots = np.asarray(sample_shot)[ft.sample_rows(offsets, rows)]
-            return ft.split_by_shot(*sp.gather_samples(offsets, u, v, r, rows), shots, cfg.cluster_folds)
+            return ft.split_by_shot(*sp.gather_samples(offsets, u, v, r, rows), _shots_of(offsets, sample_shot, rows),
+                                    cfg.cluster_folds)
         if not split_memo:
             split_memo.append(ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds) if usable else None)
         return split_memo[0]
@@ -770,8 +779,7 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot
     group_ridge = None
     if thinned is not None:  # a large object: validation and safeguard on a thinned copy
         sub_offsets, sub_u, sub_v, sub_r = sp.gather_samples(offsets, u, v, r, thinned)
-        sub_shot = np.asarray(sample_shot)[ft.sample_rows(ft._offsets(offsets), thinned)]
-        ft.release_pages(sample_shot)  # a mapped input: read once here
+        sub_shot = _shots_of(offsets, sample_shot, thinned)
         sub_n = ft.uncensored_count(sub_offsets, sub_r)
         sub_rms, _ = _rms(params[:, None], ones[thinned], cluster[thinned], sub_offsets, sub_u, sub_v, sub_r, sub_n)
         limit = SURFACE_REJECT_FACTOR * sub_rms

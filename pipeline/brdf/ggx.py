@@ -18,7 +18,11 @@ shading frame (z = normal), as for :mod:`pipeline.brdf.lafortune`.
 For fixed (roughness, metalness, f0) the model is affine in the base colour, channel by channel:
 ``f_c = base_c a + b`` (:func:`affine_terms`). That makes the fit of :func:`fit_blends` exact in
 the colour and leaves three scalars, which it searches on one fixed grid (coarse, then the fine
-grid's neighbours of the coarse optimum) for every texel at once.
+grid's neighbours of the coarse optimum) for every texel at once. The terms are bilinear in
+metalness and ``f0`` over three functions of the roughness (:func:`lobe_terms`), so a texel's
+BRDF is projected on 3 functions per roughness, and each grid point's error is a few products
+of those projections (issue 19: 2.6x faster at 2048² than projecting on every grid point's own
+terms, the same grid points chosen).
 
 Why a grid and not nlopt per texel: the residual is multi-modal in the roughness for a blend of
 lobes of different widths (a sharp and a broad basis: two local optima), a per-texel local
@@ -71,6 +75,38 @@ def direction_terms(u, v):
     return u[:, 2], v[:, 2], half[:, 2], np.clip((v * half).sum(axis=1), 0.0, 1.0)
 
 
+def lobe_terms(roughness, nl, nv, nh, vh):
+    """The three functions the model is built from, for a given roughness: ``p = (1 - S) / pi``
+    (the diffuse), ``q = (1 - S) D V`` and ``s = S D V`` (the specular lobe, without and with
+    Schlick's ``S``). Everything else is a bilinear form in metalness and ``f0``::
+
+        a = (1 - m)(1 - f0) p + m q,    b = (1 - m) f0 q + s
+
+    (from ``1 - F_d = (1 - f0)(1 - S)``), which :func:`fit_blends` uses to project a BRDF on three
+    functions per roughness instead of on every grid point.
+
+    Parameters
+    ----------
+    roughness : float array; nl, nv, nh, vh : the :func:`direction_terms`, of any shape that
+        broadcasts against the roughness's (``(R, 1)`` against ``(D,)`` for a grid).
+
+    Returns
+    -------
+    p, q, s : broadcast shape, float64; 0 where the light or the view is below the horizon.
+    """
+    above = (nl > 0) & (nv > 0)
+    nl = np.maximum(nl, 1e-9)
+    nv = np.maximum(nv, 1e-9)
+    alpha2 = np.asarray(roughness, dtype=np.float64) ** 4
+    d = alpha2 / (math.pi * (nh ** 2 * (alpha2 - 1.0) + 1.0) ** 2)
+    vis = 0.5 / (nl * np.sqrt(nv ** 2 * (1.0 - alpha2) + alpha2) + nv * np.sqrt(nl ** 2 * (1.0 - alpha2) + alpha2))
+    dv = d * vis
+    schlick = (1.0 - vh) ** 5
+    zero = np.zeros(())
+    return (np.where(above, (1.0 - schlick) / math.pi, zero), np.where(above, (1.0 - schlick) * dv, zero),
+            np.where(above, schlick * dv, zero))
+
+
 def affine_terms(roughness, metallic, f0, nl, nv, nh, vh):
     """``a, b`` with ``f_c = base_c a + b`` in every channel (numpy broadcasting throughout).
 
@@ -84,20 +120,10 @@ def affine_terms(roughness, metallic, f0, nl, nv, nh, vh):
     -------
     a, b : broadcast shape, float64; 0 where the light or the view is below the horizon.
     """
-    above = (nl > 0) & (nv > 0)
-    nl = np.maximum(nl, 1e-9)
-    nv = np.maximum(nv, 1e-9)
-    alpha2 = np.asarray(roughness, dtype=np.float64) ** 4
-    d = alpha2 / (math.pi * (nh ** 2 * (alpha2 - 1.0) + 1.0) ** 2)
-    vis = 0.5 / (nl * np.sqrt(nv ** 2 * (1.0 - alpha2) + alpha2) + nv * np.sqrt(nl ** 2 * (1.0 - alpha2) + alpha2))
-    dv = d * vis
-    s = (1.0 - vh) ** 5
+    p, q, s = lobe_terms(roughness, nl, nv, nh, vh)
     m = np.asarray(metallic, dtype=np.float64)
     f0 = np.asarray(f0, dtype=np.float64)
-    fd = f0 + (1.0 - f0) * s
-    a = (1.0 - m) * (1.0 - fd) / math.pi + m * (1.0 - s) * dv
-    b = ((1.0 - m) * fd + m * s) * dv
-    return np.where(above, a, 0.0), np.where(above, b, 0.0)
+    return (1.0 - m) * (1.0 - f0) * p + m * q, (1.0 - m) * f0 * q + s
 
 
 def evaluate(base, metallic, f0, roughness, u, v) -> np.ndarray:
@@ -196,8 +222,17 @@ def _grid():
     return r.ravel(), m.ravel(), f.ravel()
 
 
-def basis_projections(basis_params: np.ndarray, chunk: int = 512):
-    """Inner products of every basis BRDF with every grid point's affine terms.
+def _bilinear_factors():
+    """``alpha = (1 - m)(1 - f0)``, ``beta = (1 - m) f0`` and ``m`` of every (metalness, f0) pair,
+    each ``(M F,)`` float64, index ``im * F + jf`` (:func:`lobe_terms`)."""
+    m, f = np.meshgrid(METALNESS_GRID, F0_GRID, indexing="ij")
+    m, f = m.ravel(), f.ravel()
+    return (1.0 - m) * (1.0 - f), (1.0 - m) * f, m
+
+
+def basis_projections(basis_params: np.ndarray):
+    """Inner products (over the :func:`quadrature`) of every basis BRDF with the three
+    :func:`lobe_terms` of every roughness, and of the model's terms among themselves.
 
     Parameters
     ----------
@@ -205,36 +240,27 @@ def basis_projections(basis_params: np.ndarray, chunk: int = 512):
 
     Returns
     -------
-    pa, pb : (C, 3, G, B) float64, ``sum_d w_d f_(c,b,ch)(d) a_g(d)`` (and with ``b_g``);
+    proj : (C, 3, B, R, 3) float64, ``sum_d w_d f_(c,b,ch)(d) t_(r,j)(d)`` for t = p, q, s;
     gram : (C, 3, B, B) float64, ``sum_d w_d f_b f_b'`` per channel;
-    aa, ab, bb : (G,) float64, ``sum_d w_d a_g a_g`` etc.
+    aa, ab, bb : (G,) float64, ``sum_d w_d a_g a_g`` etc. of every fine grid point (:func:`_grid` order).
     """
     u, v, quadrature_weight = quadrature()
     clusters, bases = basis_params.shape[:2]
     params = np.asarray(basis_params, dtype=np.float64)
     values = np.stack([[lafortune.evaluate(params[c, b], u, v) for b in range(bases)]
                        for c in range(clusters)])  # (C, B, D, 3)
-    values = np.moveaxis(values, 3, 2)  # (C, B, 3, D)
-    cosines = direction_terms(u, v)
-    r, m, f = _grid()
-    grid = len(r)
-    pa = np.empty((clusters, bases * 3, grid))
-    pb = np.empty_like(pa)
-    aa, ab, bb = (np.empty(grid) for _ in range(3))
-    gram = np.einsum("kbcd,kecd->kcbe", values * quadrature_weight, values)
-    flat = values.reshape(clusters, bases * 3, -1) * quadrature_weight
-    for start in range(0, grid, chunk):
-        sl = slice(start, start + chunk)
-        a, b = affine_terms(r[sl, None], m[sl, None], f[sl, None], *cosines)  # (g, D)
-        pa[:, :, sl] = flat @ a.T
-        pb[:, :, sl] = flat @ b.T
-        aa[sl] = (a * a) @ quadrature_weight
-        ab[sl] = (a * b) @ quadrature_weight
-        bb[sl] = (b * b) @ quadrature_weight
-    shape = (clusters, bases, 3, grid)
-    pa = np.ascontiguousarray(np.transpose(pa.reshape(shape), (0, 2, 3, 1)))
-    pb = np.ascontiguousarray(np.transpose(pb.reshape(shape), (0, 2, 3, 1)))
-    return pa, pb, gram, aa, ab, bb
+    values = np.moveaxis(values, 3, 2) * np.sqrt(quadrature_weight)  # (C, B, 3, D), weighted
+    terms = np.stack(np.broadcast_arrays(*lobe_terms(ROUGHNESS_GRID[:, None], *direction_terms(u, v))), axis=1)  # (R, 3, D)
+    terms = terms * np.sqrt(quadrature_weight)
+    proj = np.ascontiguousarray(np.einsum("kbcd,rtd->kcbrt", values, terms))
+    gram = np.einsum("kbcd,kecd->kcbe", values, values)
+    tt = np.einsum("rtd,rsd->rts", terms, terms)  # (R, 3, 3) Gram of p, q, s per roughness
+    pp, pq, ps, qq, qs, ss = (tt[:, i, j, None] for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    alpha, beta, m = _bilinear_factors()
+    aa = alpha ** 2 * pp + 2.0 * alpha * m * pq + m ** 2 * qq
+    ab = alpha * beta * pq + alpha * ps + m * beta * qq + m * qs
+    bb = beta ** 2 * qq + 2.0 * beta * qs + ss
+    return proj, gram, aa.ravel(), ab.ravel(), bb.ravel()
 
 
 def fit_blends(basis_params: np.ndarray, cluster: np.ndarray, weights: np.ndarray) -> FallbackFit:
@@ -258,14 +284,18 @@ def fit_blends(basis_params: np.ndarray, cluster: np.ndarray, weights: np.ndarra
     sse = np.zeros(n)
     total = np.zeros(n)
     if n and clusters:
-        pa, pb, gram, aa, ab, bb = basis_projections(basis_params)
+        proj, gram, aa, ab, bb = basis_projections(basis_params)
         shape = (len(ROUGHNESS_GRID), len(METALNESS_GRID), len(F0_GRID))
         coarse = _coarse_points(shape, COARSE_STEP)
-        # the coarse pass reads its grid points contiguously per basis (C, 3, B, G_coarse): its
-        # loops over grid points then vectorise (the fine pass reads a few points per texel)
-        pa_coarse = np.ascontiguousarray(np.transpose(pa[:, :, coarse], (0, 1, 3, 2)))
-        pb_coarse = np.ascontiguousarray(np.transpose(pb[:, :, coarse], (0, 1, 3, 2)))
-        _fit_kernel(pa, pb, pa_coarse, pb_coarse, coarse, gram, aa, ab, bb, cluster, weights, np.array(shape),
+        pairs = shape[1] * shape[2]
+        # the coarse grid as (roughness row, (metalness, f0) pair) tables: its inner loop runs
+        # over contiguous pairs and vectorises (the fine pass reads a few points per texel)
+        rows = np.arange(0, shape[0], COARSE_STEP[0])
+        pair = (coarse[: len(coarse) // len(rows)] % pairs).astype(np.int64)
+        flat = rows[:, None] * pairs + pair
+        factors = _bilinear_factors()
+        _fit_kernel(proj, gram, aa, ab, bb, *factors, rows, pair, aa[flat], ab[flat], bb[flat],
+                    *(np.ascontiguousarray(x[pair]) for x in factors), cluster, weights, np.array(shape),
                     np.array(COARSE_STEP), out_g, base, sse, total)
     r, m, f = _grid()
     residual = np.sqrt(np.divide(np.maximum(sse, 0.0), total, out=np.zeros(n), where=total > 0))
@@ -274,19 +304,21 @@ def fit_blends(basis_params: np.ndarray, cluster: np.ndarray, weights: np.ndarra
 
 
 @njit(cache=True, inline="always")
-def _grid_error(pa, pb, gram_yy, aa, ab, bb, c, w, g, base_out):
-    """Weighted SSE of grid point ``g`` for one texel (its best base colour into ``base_out``)."""
+def _grid_error(y, yy, aa, ab, bb, alpha, beta, metal, g, pairs, base_out):
+    """Weighted SSE of fine grid point ``g`` for one texel whose projections on the roughness
+    terms are ``y (3, R, 3)`` and whose squared norms are ``yy (3,)``; its best base colour
+    into ``base_out``. ``pairs`` = M F (the grid's (metalness, f0) pairs per roughness)."""
+    ir = g // pairs
+    mf = g - ir * pairs
     total = 0.0
     for ch in range(3):
-        ya = 0.0
-        yb = 0.0
-        for k in range(w.shape[0]):
-            ya += w[k] * pa[c, ch, g, k]
-            yb += w[k] * pb[c, ch, g, k]
-        colour = (ya - ab[g]) / aa[g] if aa[g] > 0 else 0.0
+        ya = alpha[mf] * y[ch, ir, 0] + metal[mf] * y[ch, ir, 1]
+        yb = beta[mf] * y[ch, ir, 1] + y[ch, ir, 2]
+        a = ya - ab[g]
+        colour = a / aa[g] if aa[g] > 0 else 0.0
         colour = min(max(colour, 0.0), BASE_MAX)
         base_out[ch] = colour
-        total += gram_yy[ch] - 2.0 * yb + bb[g] - 2.0 * colour * (ya - ab[g]) + colour * colour * aa[g]
+        total += yy[ch] - 2.0 * yb + bb[g] - 2.0 * colour * a + colour * colour * aa[g]
     return total
 
 
@@ -302,65 +334,70 @@ FIT_BLOCK = 256
 
 
 @njit(parallel=prange_only(), cache=True)
-def _fit_kernel(pa, pb, pa_coarse, pb_coarse, coarse, gram, aa, ab, bb, cluster, weights, shape, step,
-                out_g, base, sse, total):
-    """Coarse grid, then the fine grid's neighbours of the coarse optimum, per texel."""
+def _fit_kernel(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_ab, c_bb, c_alpha, c_beta, c_metal,
+                cluster, weights, shape, step, out_g, base, sse, total):
+    """Coarse grid, then the fine grid's neighbours of the coarse optimum, per texel. The coarse
+    grid is ``rows (Rc,)`` of roughness by ``pair (Pc,)`` (metalness, f0) pairs, with its
+    ``c_aa, c_ab, c_bb (Rc, Pc)`` and ``c_alpha, c_beta, c_metal (Pc,)``."""
     n = cluster.shape[0]
     for block in prange((n + FIT_BLOCK - 1) // FIT_BLOCK):
-        ya = np.empty((3, coarse.shape[0]))
-        yb = np.empty((3, coarse.shape[0]))
-        errors = np.empty(coarse.shape[0])
+        y = np.empty((3, proj.shape[3], 3))
+        colour = np.empty(3)
+        errors = np.empty(pair.shape[0])
         for t in range(block * FIT_BLOCK, min(n, (block + 1) * FIT_BLOCK)):
-            _fit_one(pa, pb, pa_coarse, pb_coarse, coarse, gram, aa, ab, bb, cluster[t], weights[t], shape, step,
-                     ya, yb, errors, t, out_g, base, sse, total)
+            _fit_one(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_ab, c_bb, c_alpha, c_beta,
+                     c_metal, cluster[t], weights[t], shape, step, y, colour, errors, t, out_g, base, sse, total)
 
 
 @njit(cache=True)
-def _fit_one(pa, pb, pa_coarse, pb_coarse, coarse, gram, aa, ab, bb, c, w, shape, step, ya, yb, errors, t,
-             out_g, base, sse, total):
+def _fit_one(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_ab, c_bb, c_alpha, c_beta, c_metal,
+             c, w, shape, step, y, colour, errors, t, out_g, base, sse, total):
     """:func:`_fit_kernel` for texel ``t`` of cluster ``c`` and weights ``w (B,)``. The coarse
-    errors are the same sums as :func:`_grid_error`'s, in the same order (same bits)."""
+    errors are the sums of :func:`_grid_error`, in the same order (same bits)."""
     nr, nm, nf = shape[0], shape[1], shape[2]
-    n_coarse = coarse.shape[0]
+    pairs = nm * nf
     yy = np.zeros(3)
     for ch in range(3):
         for i in range(w.shape[0]):
             for j in range(w.shape[0]):
                 yy[ch] += w[i] * w[j] * gram[c, ch, i, j]
-    total[t] = yy[0] + yy[1] + yy[2]
-    for ch in range(3):
-        for g in range(n_coarse):
-            ya[ch, g] = 0.0
-            yb[ch, g] = 0.0
+        for ir in range(nr):
+            for term in range(3):
+                y[ch, ir, term] = 0.0
         for k in range(w.shape[0]):
             wk = w[k]
-            for g in range(n_coarse):
-                ya[ch, g] += wk * pa_coarse[c, ch, k, g]
-                yb[ch, g] += wk * pb_coarse[c, ch, k, g]
-    for g in range(n_coarse):
-        errors[g] = 0.0
-    for ch in range(3):
-        for g in range(n_coarse):
-            full = coarse[g]
-            a = ya[ch, g] - ab[full]
-            colour = a / aa[full] if aa[full] > 0 else 0.0
-            colour = min(max(colour, 0.0), BASE_MAX)
-            errors[g] += yy[ch] - 2.0 * yb[ch, g] + bb[full] - 2.0 * colour * a + colour * colour * aa[full]
+            for ir in range(nr):
+                for term in range(3):
+                    y[ch, ir, term] += wk * proj[c, ch, k, ir, term]
+    total[t] = yy[0] + yy[1] + yy[2]
     best = np.inf
     best_g = 0
-    for g in range(n_coarse):
-        if errors[g] < best:
-            best, best_g = errors[g], coarse[g]
-    i0 = best_g // (nm * nf)
+    for row in range(rows.shape[0]):
+        ir = rows[row]
+        for q in range(pair.shape[0]):
+            errors[q] = 0.0
+        for ch in range(3):
+            y_p, y_q, y_s, yy_ch = y[ch, ir, 0], y[ch, ir, 1], y[ch, ir, 2], yy[ch]
+            for q in range(pair.shape[0]):
+                ya = c_alpha[q] * y_p + c_metal[q] * y_q
+                yb = c_beta[q] * y_q + y_s
+                a = ya - c_ab[row, q]
+                norm = c_aa[row, q]
+                value = a / norm if norm > 0 else 0.0
+                value = min(max(value, 0.0), BASE_MAX)
+                errors[q] += yy_ch - 2.0 * yb + c_bb[row, q] - 2.0 * value * a + value * value * norm
+        for q in range(pair.shape[0]):
+            if errors[q] < best:
+                best, best_g = errors[q], ir * pairs + pair[q]
+    i0 = best_g // pairs
     j0 = (best_g // nf) % nm
     k0 = best_g % nf
-    colour = np.zeros(3)
     for i in range(max(0, i0 - step[0] + 1), min(nr, i0 + step[0])):
         for j in range(max(0, j0 - step[1] + 1), min(nm, j0 + step[1])):
             for k in range(max(0, k0 - step[2] + 1), min(nf, k0 + step[2])):
                 g = (i * nm + j) * nf + k
-                e = _grid_error(pa, pb, yy, aa, ab, bb, c, w, g, colour)
+                e = _grid_error(y, yy, aa, ab, bb, alpha, beta, metal, g, pairs, colour)
                 if e < best:
                     best, best_g = e, g
     out_g[t] = best_g
-    sse[t] = _grid_error(pa, pb, yy, aa, ab, bb, c, w, best_g, base[t])
+    sse[t] = _grid_error(y, yy, aa, ab, bb, alpha, beta, metal, best_g, pairs, base[t])

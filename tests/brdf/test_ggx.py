@@ -90,3 +90,23 @@ def test_fit_errors_are_the_weighted_least_squares_of_its_parameters():
                          np.full(n, fit.roughness[t]), u, v)
         expected = np.sqrt((w[:, None] * (f - g) ** 2).sum() / (w[:, None] * f ** 2).sum())
         assert fit.residual[t] == pytest.approx(expected, rel=1e-3)
+
+
+def test_affine_terms_are_the_metallic_roughness_brdf():
+    """The bilinear form the fit projects on (:func:`ggx.lobe_terms`) is the glTF model, written
+    out here term by term: Fresnel, GGX D, height-correlated Smith V, both workflows."""
+    rng = np.random.default_rng(5)
+    u, v = _hemisphere(500, 6), _hemisphere(500, 7)
+    base, metallic, f0, roughness = rng.uniform(0, 1, (500, 3)), rng.uniform(0, 1, 500), rng.uniform(0, 0.9, 500), \
+        rng.uniform(0.05, 1, 500)
+    h = (u + v) / np.linalg.norm(u + v, axis=1, keepdims=True)
+    nl, nv, nh, vh = u[:, 2], v[:, 2], h[:, 2], (v * h).sum(1)
+    alpha2 = roughness ** 4
+    d = alpha2 / (np.pi * (nh ** 2 * (alpha2 - 1) + 1) ** 2)
+    vis = 0.5 / (nl * np.sqrt(nv ** 2 * (1 - alpha2) + alpha2) + nv * np.sqrt(nl ** 2 * (1 - alpha2) + alpha2))
+    schlick = (1 - vh) ** 5
+    fresnel_d = f0 + (1 - f0) * schlick
+    fresnel_m = base + (1 - base) * schlick[:, None]
+    expected = ((1 - metallic) * ((1 - fresnel_d) / np.pi))[:, None] * base \
+        + ((1 - metallic) * fresnel_d * d * vis)[:, None] + metallic[:, None] * fresnel_m * (d * vis)[:, None]
+    np.testing.assert_allclose(ggx.evaluate(base, metallic, f0, roughness, u, v), expected, rtol=1e-10, atol=1e-14)

@@ -629,14 +629,19 @@ def _assigned_sse_total(params, offsets, u, v, r, intensity_weight) -> float:
     return float((ft.lumitexel_errors(params, offsets, u, v, r, None, intensity_weight).min(axis=1) * counts).sum())
 
 
-#: Above this many lumitexels, coherent labels are first tried on a random thinned copy of this
-#: many (:func:`surface_projection.thinned_lumitexels`): if those do not predict the held-out
-#: shots better, the whole object's labels are not computed (issue 19: on the 24 x 2048^2
-#: object they took 117 s to be rejected). The surface graph of the copy joins farther
-#: neighbours, and every weight of the cut is relative to the data terms (:func:`labels.potts_weight`):
-#: the same object at a lower resolution. Objects up to this size (every shared capture) take
-#: the one whole-object run.
+#: Above this many lumitexels, coherent labels are first tried on a random thinned copy of
+#: :data:`LABELS_SCREEN_SIZE` (:func:`surface_projection.thinned_lumitexels`): if those do not
+#: predict the held-out shots better, the whole object's labels are not computed (issue 19: on
+#: the 24 x 2048^2 object they took 117 s to be rejected). The surface graph of the copy joins
+#: farther neighbours, and every weight of the cut is relative to the data terms
+#: (:func:`labels.potts_weight`): the same object at a lower resolution. Objects up to this size
+#: (every shared capture) take the one whole-object run.
 LABELS_SCREENED_ABOVE = 1 << 20
+#: Lumitexels of that thinned copy: the held-out gain is a mean over its texels, and the copy
+#: is still larger than the objects the whole-object run is judged on (the shared captures,
+#: ~430 k). On the 24 x 2048^2 object: gain -17.9 % on 2^20, %s on 2^19; the screen's cost
+#: (the copy's graph cut on every texel, its data terms) about halves.
+LABELS_SCREEN_SIZE = 1 << 19
 
 
 def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cfg: MaterialFitConfig, progress):
@@ -651,7 +656,8 @@ def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cf
     capture with one material and no twin (the DiLiGenT ball) so keeps its one cluster unless
     a second material really predicts better. Every label's BRDF is then refitted on all its
     lumitexels' samples like the clusters' (``final_evals``). An object of more than
-    :data:`LABELS_SCREENED_ABOVE` lumitexels must first pass the same check on a thinned copy.
+    :data:`LABELS_SCREENED_ABOVE` lumitexels must first pass the same check on a thinned copy
+    (:data:`LABELS_SCREEN_SIZE`).
     ``shot_split(rows=None)`` gives the kept and held-out samples of every lumitexel or of
     ``rows`` (None without shots).
 
@@ -662,7 +668,8 @@ def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cf
         ``labels_screened_on``: lumitexels of the thinned copy, 0 when none was used).
     """
     screened_on = 0
-    rows = sp.thinned_lumitexels(len(cluster), LABELS_SCREENED_ABOVE, seed=cfg.seed)
+    rows = (sp.thinned_lumitexels(len(cluster), LABELS_SCREEN_SIZE, seed=cfg.seed)
+            if len(cluster) > LABELS_SCREENED_ABOVE else None)
     thinned = None if rows is None else shot_split(rows)
     if thinned is not None:
         _, _, gain = _checked_labels(params, cluster[rows], position[rows], thinned, lobes, cfg,

@@ -295,10 +295,13 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
 
 
 @njit(parallel=prange_only(), cache=True, fastmath=False)
-def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, reference, ata_all, atb_all):
+def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, reference, ata_all, atb_all,
+                             values, first_sample):
     """M-weighted normal equations ``ata_all (n_sel, B, B)``, ``atb_all (n_sel, B)`` per lumitexel
-    (censored samples linearised at ``reference (C, B)``, see :func:`_censored_target`)."""
+    (censored samples linearised at ``reference (C, B)``, see :func:`_censored_target`). With a
+    non-empty ``values (S', B, 3)``, each sample's basis values go to row ``s - first_sample``."""
     bmax = basis.shape[1]
+    keep_values = values.shape[0] > 0
     n_sel = sel.shape[0]
     nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
     for blk in prange(nb):
@@ -313,6 +316,10 @@ def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat,
                 for j in range(m):
                     for c in range(3):
                         vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
+                if keep_values:
+                    for j in range(m):
+                        for c in range(3):
+                            values[s - first_sample, j, c] = vals[j, c]
                 r0, r1, r2 = r[s, 0], r[s, 1], r[s, 2]
                 if ft._censored(r, s):
                     r0, r1, r2, keep = _censored_target(vals, float(r0), float(r1), float(r2), reference[k], m)
@@ -373,8 +380,10 @@ def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights
 
 
 @njit(parallel=prange_only(), cache=True, fastmath=False)
-def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
-    """Plain SSE per lumitexel with its weights (column 0) and with the cluster BRDF alone (1)."""
+def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse, values, first_sample):
+    """Plain SSE per lumitexel with its weights (column 0) and with the cluster BRDF alone (1);
+    the basis values are read from a non-empty ``values`` (see :func:`_normal_equations_kernel`)."""
+    stored = values.shape[0] > 0
     n_sel = sel.shape[0]
     nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
     for blk in prange(nb):
@@ -389,10 +398,16 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
                     continue
                 dxy, dz = lf.direction_terms(u, v, s)
                 for c in range(3):
-                    own = lf.brdf_value(basis[k, 0], c, dxy, dz) * u[s, 2]
-                    pred = weights[li, 0] * own
-                    for j in range(1, m):
-                        pred += weights[li, j] * lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
+                    if stored:
+                        own = values[s - first_sample, 0, c]
+                        pred = weights[li, 0] * own
+                        for j in range(1, m):
+                            pred += weights[li, j] * values[s - first_sample, j, c]
+                    else:
+                        own = lf.brdf_value(basis[k, 0], c, dxy, dz) * u[s, 2]
+                        pred = weights[li, 0] * own
+                        for j in range(1, m):  # the stored values' products, in their order
+                            pred += weights[li, j] * (lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2])
                     e0 += (pred - r[s, c]) ** 2
                     e1 += (own - r[s, c]) ** 2
             sse[li, 0] = e0
@@ -400,7 +415,7 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse):
 
 
 def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
-                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, reference=None, sel=None):
+                     intensity_weight: float = ft.DEFAULT_INTENSITY_WEIGHT, reference=None, sel=None, values=None):
     """Eq. 7's normal equations of every (selected) lumitexel in its cluster's basis.
 
     Parameters
@@ -411,12 +426,15 @@ def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
     reference : (C, B) float, each cluster's BRDF as weights of its basis, where censored
         samples are linearised (:func:`_censored_target`); None: basis slot 0 is the cluster BRDF.
     sel : (n,) int lumitexels, None = all (n = L).
+    values : optional :func:`sample_values` buffer of ``sel``, filled with every sample's basis
+        values for :func:`lumitexel_sse` (which then evaluates no BRDF).
 
     Returns
     -------
     ata : (n, B, B) float64; atb : (n, B) float64.
     """
     sel = ft._sel(offsets, sel)
+    values, first_sample = _value_store(values, offsets, sel, basis.shape[1])
     bmax = basis.shape[1]
     ata = np.zeros((len(sel), bmax, bmax))
     atb = np.zeros((len(sel), bmax))
@@ -425,20 +443,45 @@ def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
                      else np.ascontiguousarray(reference, dtype=np.float64))
         for piece in ft.sample_passes(offsets, sel, u, v, r):
             _normal_equations_kernel(basis, nbasis, cluster[piece], sel[piece], offsets, u, v, r,
-                                     ft.error_matrix(intensity_weight), reference, ata[piece], atb[piece])
+                                     ft.error_matrix(intensity_weight), reference, ata[piece], atb[piece],
+                                     values, first_sample)
     return ata, atb
 
 
-def lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights, sel=None) -> np.ndarray:
+def lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights, sel=None, values=None) -> np.ndarray:
     """``(n, 2)`` plain SSE per (selected, ``sel (n,)``, None = all) lumitexel with ``weights
-    (n, B)`` / with basis slot 0 alone; ``cluster (n,)`` of the selected lumitexels."""
+    (n, B)`` / with basis slot 0 alone; ``cluster (n,)`` of the selected lumitexels. ``values``:
+    the buffer :func:`normal_equations` filled for the same ``sel`` (the same bits, no BRDF
+    evaluated)."""
     sel = ft._sel(offsets, sel)
+    values, first_sample = _value_store(values, offsets, sel, basis.shape[1])
     sse = np.zeros((len(sel), 2))
     with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
         weights = np.ascontiguousarray(weights)
         for piece in ft.sample_passes(offsets, sel, u, v, r):
-            _sse_kernel(basis, nbasis, cluster[piece], sel[piece], offsets, u, v, r, weights[piece], sse[piece])
+            _sse_kernel(basis, nbasis, cluster[piece], sel[piece], offsets, u, v, r, weights[piece], sse[piece],
+                        values, first_sample)
     return sse
+
+
+def sample_values(offsets, sel, bases: int) -> np.ndarray:
+    """An empty buffer for the basis values of the samples of ``sel``, consecutive lumitexels:
+    ``(S', B, 3)`` float64, one row per sample (what one pass of :func:`normal_equations` can
+    hand to :func:`lumitexel_sse`: the BRDF evaluations are most of either pass)."""
+    sel = np.asarray(sel)
+    count = int(offsets[sel[-1] + 1] - offsets[sel[0]]) if len(sel) else 0
+    return np.empty((count, bases, 3))
+
+
+def _value_store(values, offsets, sel, bases: int):
+    """The kernels' ``(values, first_sample)``: an empty array when there is no buffer, else the
+    buffer checked against ``sel`` (consecutive lumitexels, as :func:`sample_values` made it)."""
+    if values is None:
+        return np.zeros((0, bases, 3)), 0
+    first = int(offsets[sel[0]]) if len(sel) else 0
+    if len(sel) and (np.any(np.diff(sel) != 1) or values.shape != (int(offsets[sel[-1] + 1]) - first, bases, 3)):
+        raise ValueError("a sample-value buffer needs consecutive lumitexels and one row per sample")
+    return values, first
 
 
 def texel_neighbours(texel, radius: int):

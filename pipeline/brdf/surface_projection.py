@@ -50,12 +50,14 @@ import hashlib
 
 import numpy as np
 import scipy.sparse as sparse
+from numba import njit, prange
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import fitting as ft
 from . import lafortune as lf
 from . import projection as pj
+from ..jit import prange_only
 
 #: Bases per group: three diffuse (one per channel), then the lobe widths.
 DIFFUSE_BASES = 3
@@ -206,21 +208,54 @@ def gaussian_voxel_matrix(centre, voxel_group, sigma: float) -> sparse.csr_matri
     merl_gourd unchanged. The pairs now come from ``query_pairs`` and the matrix is assembled
     directly: the same bits at half the time, 1.4 of 2.5 s on the demo's pyramid.)
     """
-    rows, cols, vals = [], [], []
+    firsts, seconds, weights = [], [], []
     for g in np.unique(voxel_group):
         idx = np.flatnonzero(voxel_group == g)
         pairs = cKDTree(centre[idx]).query_pairs(3.0 * sigma, output_type="ndarray")
         i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
-        weight = np.exp(-0.5 * (np.sqrt(((centre[i] - centre[j]) ** 2).sum(axis=1)) / sigma) ** 2)
-        rows += [i, j, idx]
-        cols += [j, i, idx]
-        vals += [weight, weight, np.full(len(idx), 2.0)]
+        firsts.append(i)
+        seconds.append(j)
+        weights.append(np.exp(-0.5 * (np.sqrt(((centre[i] - centre[j]) ** 2).sum(axis=1)) / sigma) ** 2))
     n = len(centre)
-    row, col, val = (np.concatenate(x) if x else np.zeros(0) for x in (rows, cols, vals))
-    order = np.argsort(row.astype(np.int64) * n + col, kind="stable")
-    index = np.int32 if n < 2 ** 31 and len(order) < 2 ** 31 else np.int64
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(row.astype(np.int64), minlength=n))]).astype(index)
-    return sparse.csr_matrix((val[order], col[order].astype(index), indptr), shape=(n, n))
+    i, j, weight = (np.concatenate(x) if x else np.zeros(0, np.int64) for x in (firsts, seconds, weights))
+    indptr = np.zeros(n + 1, np.int64)
+    indptr[1:] = np.cumsum(np.bincount(i, minlength=n) + np.bincount(j, minlength=n) + 1)
+    index = np.int32 if n < 2 ** 31 and indptr[-1] < 2 ** 31 else np.int64
+    indices = np.empty(indptr[-1], index)
+    data = np.empty(indptr[-1])
+    _fill_symmetric_rows(indptr, i, j, weight.astype(np.float64), 2.0, indices, data)
+    return sparse.csr_matrix((data, indices, indptr.astype(index)), shape=(n, n))
+
+
+@njit(parallel=prange_only(), cache=True)
+def _fill_symmetric_rows(indptr, first, second, weight, diagonal, indices, data):
+    """CSR rows of the symmetric matrix with ``weight`` at (first, second) and (second, first)
+    and ``diagonal`` on the diagonal, each row's columns sorted (the entries are unique).
+
+    Written by hand: assembling it from coordinates (scipy's conversion, or one argsort of every
+    entry) took 3.9-5.9 s for the 23 M entries of the 2048² object's finest level, most of it in
+    sorting and in the coordinate arrays' own memory; a row's sort here is of ~200 columns."""
+    n = indptr.shape[0] - 1
+    fill = indptr[:-1].copy()
+    for row in range(n):
+        indices[fill[row]] = row
+        data[fill[row]] = diagonal
+        fill[row] += 1
+    for p in range(first.shape[0]):
+        a, b = first[p], second[p]
+        indices[fill[a]] = b
+        data[fill[a]] = weight[p]
+        fill[a] += 1
+        indices[fill[b]] = a
+        data[fill[b]] = weight[p]
+        fill[b] += 1
+    for row in prange(n):
+        lo, hi = indptr[row], indptr[row + 1]
+        order = np.argsort(indices[lo:hi])
+        cols = indices[lo:hi][order]
+        vals = data[lo:hi][order]
+        indices[lo:hi] = cols
+        data[lo:hi] = vals
 
 
 def interpolation_matrix(centre, voxel_group, points, point_group, voxel: float, k: int = 8) -> sparse.csr_matrix:
@@ -331,12 +366,17 @@ class SurfacePyramid:
         """
         return self.at(self.level_weights(pooled, cluster_prior, nbasis, ridge, fixed_peak), rows)
 
-    def at(self, weights, rows=None) -> np.ndarray:
+    def at(self, weights, rows=None, within=None) -> np.ndarray:
         """The finest level's weights ``(V, B)`` (:meth:`level_weights`) at the lumitexels ``rows``
-        (None = all): ``(n, B)`` float64."""
+        (None = all): ``(n, B)`` float64; with ``within (m,)``, indices into ``rows``, at those
+        only (``(m, B)``: the rows' interpolation is built once for every subset of them)."""
         if self.finest is None:
-            return weights if rows is None else weights[rows]
-        return self.interpolation(rows) @ weights
+            picked = weights if rows is None else weights[rows]
+        else:
+            picked = self.interpolation(rows)
+        if within is not None:
+            picked = picked[within]
+        return picked if self.finest is None else picked @ weights
 
     def interpolation(self, rows=None) -> sparse.csr_matrix:
         """``(n, V)`` :func:`interpolation_matrix` from the finest level to the lumitexels ``rows``
@@ -574,36 +614,47 @@ def _solve_in_chunks(basis, nbasis, cluster, offsets, u, v, r, intensity_weight,
 
     The pooled equations are sums over lumitexels, so they are accumulated chunk by chunk; each
     chunk's own equations are then built again for its solve (one more pass over the samples,
-    against holding ``(L, B, B)`` for the whole object). ``ridge_l (L,)`` is each lumitexel's
+    against holding ``(L, B, B)`` for the whole object), in pieces of :data:`VALUE_CHUNK` whose
+    basis values that pass keeps for the SSE. ``ridge_l (L,)`` is each lumitexel's
     chosen ridge; each ridge's pooled solves are done once. ``equations``: ``(ata, atb)`` of
     every lumitexel when the caller has them already (used when one chunk holds them all).
     """
     n_lum = len(cluster)
     chunks = list(_row_chunks(n_lum))
 
-    def own_equations(rows):
+    def own_equations(rows, values=None):
         if equations is None:
             return pj.normal_equations(basis, nbasis, cluster[rows], offsets, u, v, r, intensity_weight, reference,
-                                       sel=rows)
+                                       sel=rows, values=values)
         return equations if len(chunks) == 1 else (equations[0][rows], equations[1][rows])
 
     pooled = pyramid.pool_streamed((rows, pj.stack_normal_equations(*own_equations(rows))) for rows in chunks)
     level = {value: pyramid.level_weights(pooled, reference, nbasis, value, fixed_peak) for value in np.unique(ridge_l)}
     weights = np.zeros((n_lum, basis.shape[1]), np.float32)
     sse = np.zeros(n_lum)
-    for rows in chunks:
-        ata, atb = own_equations(rows)
+    # the second pass: each piece's equations built again, their basis values kept for its SSE
+    # (pieces of VALUE_CHUNK: ~100 MB of values; per-lumitexel solves, so the same weights)
+    pieces = chunks if equations is not None else list(_row_chunks(n_lum, VALUE_CHUNK))
+    for rows in pieces:
+        values = None if equations is not None else pj.sample_values(offsets, rows, basis.shape[1])
+        ata, atb = own_equations(rows, values)
         chunk = np.zeros((len(rows), basis.shape[1]))
         for value, solves in level.items():
             mine = np.flatnonzero(ridge_l[rows] == value)
             if len(mine) == 0:
                 continue
             at = rows[mine]
-            chunk[mine] = _own_solve(ata[mine], atb[mine], cluster[at], nbasis, pyramid.at(solves, at),
+            chunk[mine] = _own_solve(ata[mine], atb[mine], cluster[at], nbasis, pyramid.at(solves, rows, mine),
                                      reference[cluster[at]], fine_ridge, fixed_peak)
         weights[rows] = chunk
-        sse[rows] = pj.lumitexel_sse(basis, nbasis, cluster[rows], offsets, u, v, r, chunk, sel=rows)[:, 0]
+        sse[rows] = pj.lumitexel_sse(basis, nbasis, cluster[rows], offsets, u, v, r, chunk, sel=rows,
+                                     values=values)[:, 0]
     return weights, sse
+
+
+#: Lumitexels per piece of :func:`_solve_in_chunks`'s second pass (its sample values: ~8
+#: samples x 8 bases x 3 channels x 8 bytes each, ~100 MB per piece).
+VALUE_CHUNK = 1 << 16
 
 
 #: Lumitexels the surface projection's validation and its safeguard look at, at most: a larger

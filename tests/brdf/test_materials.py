@@ -265,7 +265,8 @@ def test_labels_of_a_large_object_are_first_tried_on_a_thinned_copy(monkeypatch)
     real = lb.coherent_labels
     monkeypatch.setattr(lb, "coherent_labels", lambda params, offsets, *a, **k: sizes.append(len(offsets) - 1)
                         or real(params, offsets, *a, **k))
-    monkeypatch.setattr(mt, "LABELS_SCREENED_ABOVE", 1500)
+    monkeypatch.setattr(mt, "LABELS_SCREENED_ABOVE", 3000)
+    monkeypatch.setattr(mt, "LABELS_SCREEN_SIZE", 1500)
     base = dict(materials=None, subset_size=2000, refit_size=3000, projection="texture", pfa_iterations=0)
     d, position, shot = _twins_with_shots(seed=5)
     twins = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, mt.MaterialFitConfig(**base), position=position,

@@ -85,6 +85,29 @@ def test_projection_sse_matches_direct_evaluation():
     assert np.all(sse[:, 0] <= sse[:, 1] * (1 + 1e-9) + 1e-12)
 
 
+def test_sample_values_kept_by_the_normal_equations_give_the_same_sse():
+    """The SSE from the basis values one pass of the normal equations kept is the SSE of
+    evaluating the basis again, bit for bit; the equations are unchanged by keeping them."""
+    d = sy.make_lumitexels(2, width=16, height=16, empty_fraction=0.05, seed=6)
+    params = np.stack([sy.MATERIAL_LIBRARY["red plastic"], sy.MATERIAL_LIBRARY["blue matte"]])
+    cluster = (d.material % 2).astype(np.int32)
+    basis, nb = pj.build_bases(params, cluster, d.texel, basis_size=4)
+    rows = np.arange(30, 170)
+    weights = np.random.default_rng(0).uniform(0, 1, (len(rows), basis.shape[1]))
+    values = pj.sample_values(d.offsets, rows, basis.shape[1])
+    kept = pj.normal_equations(basis, nb, cluster[rows], d.offsets, d.u, d.v, d.r, sel=rows, values=values)
+    plain = pj.normal_equations(basis, nb, cluster[rows], d.offsets, d.u, d.v, d.r, sel=rows)
+    for a, b in zip(kept, plain):
+        np.testing.assert_array_equal(a, b)
+    from_values = pj.lumitexel_sse(basis, nb, cluster[rows], d.offsets, d.u, d.v, d.r, weights, sel=rows, values=values)
+    evaluated = pj.lumitexel_sse(basis, nb, cluster[rows], d.offsets, d.u, d.v, d.r, weights, sel=rows)
+    np.testing.assert_array_equal(from_values, evaluated)
+    assert from_values[:, 0].sum() > 0
+    with pytest.raises(ValueError, match="consecutive"):
+        pj.lumitexel_sse(basis, nb, cluster[rows[::2]], d.offsets, d.u, d.v, d.r, weights[::2], sel=rows[::2],
+                         values=values)
+
+
 def test_ridge_bounds_weights_of_unpinned_bases():
     """A basis BRDF that is ~0 at every sampled direction must not get an unbounded weight."""
     d = sy.make_lumitexels(1, width=10, height=10, samples=(3, 4), seed=3)

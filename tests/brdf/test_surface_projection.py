@@ -159,6 +159,7 @@ def test_surface_projection_in_chunks_gives_the_weights_of_the_whole_object(monk
     whole, whole_sse, chosen, _ = sp.project_surface(*args, **options)
     assert chosen.tolist() == [1e-3, 3.0]
     monkeypatch.setattr(sp, "SOLVE_CHUNK", 97)  # not a divisor of the lumitexel count
+    monkeypatch.setattr(sp, "VALUE_CHUNK", 41)  # the second pass in pieces of its own
     assert len(list(sp._row_chunks(len(cluster)))) > 5
     chunked, chunked_sse, _, _ = sp.project_surface(*args, **options)
     np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-7)

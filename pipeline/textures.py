@@ -207,12 +207,12 @@ def gutter_sources(surface: np.ndarray, gutter: int) -> tuple:
     return nearest_known(surface, gutter_mask(surface, gutter), gutter)
 
 
-def weight_texture(index: np.ndarray, weight_image: np.ndarray, surface: np.ndarray,
-                   cluster: int, gutter: int) -> np.ndarray:
-    """Basis-weight texture of one cluster: its texels' weights, zero on every other texel.
+def weight_textures(index: np.ndarray, weight_image: np.ndarray, surface: np.ndarray, clusters: int, gutter: int):
+    """Basis-weight texture of every cluster, one at a time: its texels' weights, zero on every
+    other texel.
 
-    Gutter texels whose index (:func:`index_texture`) is this cluster repeat the weights of the
-    nearest texel of this cluster, so bilinear lookups and mip levels at the cluster's chart
+    Gutter texels whose index (:func:`index_texture`) is the cluster repeat the weights of the
+    nearest texel of the cluster, so bilinear lookups and mip levels at the cluster's chart
     borders see its own weights. Gating the gutter by the index makes the weight textures a
     partition: every texel carries the weights of at most one cluster, the one its index names,
     so summing every cluster's filtered texture never counts a gutter texel twice.
@@ -220,21 +220,34 @@ def weight_texture(index: np.ndarray, weight_image: np.ndarray, surface: np.ndar
     Parameters
     ----------
     index : (h, w) int, the index texture (gutter included); weight_image : (h, w, B) float;
-    surface : (h, w) bool.
+    surface : (h, w) bool; clusters : int.
 
-    Returns
-    -------
-    (h, w, B) float32
+    Yields
+    ------
+    (cluster, (h, w, B) float32): **one buffer for every cluster**, cleared and refilled after
+    each is handed out: use (write) each texture before asking for the next (a fresh
+    0.5 GB array per map at 2048², and boolean masks over every texel, took ~0.7 s per map).
     """
-    own = np.asarray(index) == cluster
-    mine = surface & own
-    # built and filled in place: a where() over every texel and the copy of fill_nearest took
-    # 0.7 s per map at 2048^2 (3659 x 3669 x 8 weights)
-    texture = np.zeros(np.shape(weight_image), np.float32)
-    texture[mine] = weight_image[mine]
-    rows, cols, source_rows, source_cols = nearest_known(mine, ~surface & own, gutter)
-    texture[rows, cols] = texture[source_rows, source_cols]
-    return texture
+    index = np.asarray(index)
+    height, width = index.shape
+    bases = np.shape(weight_image)[-1]
+    flat_weights = np.asarray(weight_image).reshape(-1, bases)
+    on_surface = np.flatnonzero(np.asarray(surface).ravel())
+    by_cluster = np.argsort(index.ravel()[on_surface], kind="stable")
+    bounds = np.searchsorted(index.ravel()[on_surface][by_cluster], np.arange(clusters + 1))
+    texture = np.zeros((height, width, bases), np.float32)
+    flat_texture = texture.reshape(-1, bases)
+    for cluster in range(clusters):
+        mine = on_surface[by_cluster[bounds[cluster]:bounds[cluster + 1]]]  # flat, ascending
+        flat_texture[mine] = flat_weights[mine]
+        known = np.zeros(height * width, bool)
+        known[mine] = True
+        known = known.reshape(height, width)
+        rows, cols, source_rows, source_cols = nearest_known(known, ~surface & (index == cluster), gutter)
+        texture[rows, cols] = texture[source_rows, source_cols]
+        yield cluster, texture
+        flat_texture[mine] = 0.0
+        texture[rows, cols] = 0.0
 
 
 def write_index(path, index: np.ndarray):

@@ -211,8 +211,7 @@ def write_maps(folder: Path, inputs: AssetInputs, config: Config) -> Maps:
 
     clusters = inputs.shape[0]
     weight_paths = []
-    for c in range(clusters):
-        texture = textures.weight_texture(index, weight_image, surface, c, config.gutter)
+    for c, texture in textures.weight_textures(index, weight_image, surface, clusters, config.gutter):
         weight_paths.append(textures.write_float(folder / f"weights_{c:02d}.exr", texture))
 
     if config.preview == "fitted":

@@ -10,7 +10,8 @@ also relit under their held-out shots (the accuracy that a speed-up must not los
 benchmark's naive-baseline ratio (``bench_fit.py``'s per-cluster scipy fit and per-lumitexel
 NNLS against the product kernels) is printed at the end on a subset.
 
-No assertions: it prints figures and writes them as JSON (``OUT/scale.json``).
+No assertions: it prints figures and writes them as JSON (``OUT/scale.json``), with a
+reference of the machine's speed before and after (:func:`machine_reference`: shared cores).
 
     python benchmarks/bench_scale.py                          # 512, 1024, 2048
     python benchmarks/bench_scale.py --sizes 512 1024 --evaluate 512
@@ -106,6 +107,43 @@ def naive_ratio() -> None:
                     "--naive-subset", "5000"], cwd=ROOT, check=True)
 
 
+def machine_reference(repeats: int = 50) -> dict:
+    """Milliseconds of one fixed kernel (the fit objective with its gradient on 20 k synthetic
+    lumitexels, ~180 k samples) on 1 and on 2 threads, printed beside the timings.
+
+    This VM's cores are shared: the same code took 1.7x longer on some hours than on others, on
+    every stage at once. The reference, taken just before the sizes run, says how fast the
+    machine was then (idle here: ~12 ms on one thread, ~6 ms on two), so timings taken at
+    different hours can be compared."""
+    import numba
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT))
+    from pipeline.brdf import fitting as ft
+    from pipeline.brdf import synthetic
+
+    data = synthetic.make_lumitexels(3, 160, 125, samples=(7, 11), seed=0)
+    offsets = ft._offsets(data.offsets)
+    u, v, r = ft._arrays(data.u, data.v, ft.with_censored(data.r, np.zeros(len(data.r), bool)))
+    sel = np.arange(len(offsets) - 1, dtype=np.int64)
+    params = np.array([[[0.2, -0.9, 0.9, 30.0]] * 3])
+    weights = np.ones((len(sel), 1))
+    mat = ft.error_matrix(ft.DEFAULT_INTENSITY_WEIGHT)
+    out = {"samples": int(offsets[-1])}
+    threads = numba.get_num_threads()
+    for count in sorted({1, min(2, threads), threads}):
+        numba.set_num_threads(count)
+        ft._combo_kernel(params, weights, sel, offsets, u, v, r, mat, True)  # compiled / warm
+        start = time.perf_counter()
+        for _ in range(repeats):
+            ft._combo_kernel(params, weights, sel, offsets, u, v, r, mat, True)
+        out[f"ms_{count}_threads"] = round((time.perf_counter() - start) / repeats * 1e3, 2)
+    numba.set_num_threads(threads)
+    print("machine reference (fit objective + gradient, " + f"{out['samples']:,} samples): "
+          + ", ".join(f"{k.split('_')[1]} thread(s) {v} ms" for k, v in out.items() if k.startswith("ms_")), flush=True)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[512, 1024, 2048])
@@ -114,8 +152,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-naive", action="store_true", help="skip the naive-baseline ratio")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    before = machine_reference()
     rows = [run_size(size, args.out, size in args.evaluate) for size in sorted(args.sizes)]
     print_tables(rows)
+    after = machine_reference()
+    for row in rows:
+        row["machine_reference"] = {"before": before, "after": after}
     (args.out / "scale.json").write_text(json.dumps(rows, indent=1))
     if not args.no_naive:
         naive_ratio()

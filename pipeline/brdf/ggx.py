@@ -21,8 +21,8 @@ the colour and leaves three scalars, which it searches on one fixed grid (coarse
 grid's neighbours of the coarse optimum) for every texel at once. The terms are bilinear in
 metalness and ``f0`` over three functions of the roughness (:func:`lobe_terms`), so a texel's
 BRDF is projected on 3 functions per roughness, and each grid point's error is a few products
-of those projections (issue 19: 2.6x faster at 2048² than projecting on every grid point's own
-terms, the same grid points chosen).
+of those projections (issue 19: 2.6x faster than projecting on every grid point's own terms,
+the same grid points chosen on 1 M texels of the 2048² object and the same maps).
 
 Why a grid and not nlopt per texel: the residual is multi-modal in the roughness for a blend of
 lobes of different widths (a sharp and a broad basis: two local optima), a per-texel local
@@ -286,17 +286,15 @@ def fit_blends(basis_params: np.ndarray, cluster: np.ndarray, weights: np.ndarra
     if n and clusters:
         proj, gram, aa, ab, bb = basis_projections(basis_params)
         shape = (len(ROUGHNESS_GRID), len(METALNESS_GRID), len(F0_GRID))
-        coarse = _coarse_points(shape, COARSE_STEP)
-        pairs = shape[1] * shape[2]
         # the coarse grid as (roughness row, (metalness, f0) pair) tables: its inner loop runs
         # over contiguous pairs and vectorises (the fine pass reads a few points per texel)
         rows = np.arange(0, shape[0], COARSE_STEP[0])
-        pair = (coarse[: len(coarse) // len(rows)] % pairs).astype(np.int64)
-        flat = rows[:, None] * pairs + pair
+        pair = _coarse_points((1,) + shape[1:], (1,) + COARSE_STEP[1:])  # (im * F + jf) of the coarse pairs
+        flat = rows[:, None] * (shape[1] * shape[2]) + pair
         factors = _bilinear_factors()
         _fit_kernel(proj, gram, aa, ab, bb, *factors, rows, pair, aa[flat], ab[flat], bb[flat],
-                    *(np.ascontiguousarray(x[pair]) for x in factors), cluster, weights, np.array(shape),
-                    np.array(COARSE_STEP), out_g, base, sse, total)
+                    *(x[pair] for x in factors), cluster, weights, np.array(shape), np.array(COARSE_STEP),
+                    out_g, base, sse, total)
     r, m, f = _grid()
     residual = np.sqrt(np.divide(np.maximum(sse, 0.0), total, out=np.zeros(n), where=total > 0))
     return FallbackFit(base.astype(np.float32), m[out_g].astype(np.float32), f[out_g].astype(np.float32),

@@ -206,7 +206,9 @@ def gaussian_voxel_matrix(centre, voxel_group, sigma: float) -> sparse.csr_matri
     with that weight, and a diagonal of 1 measured no better: relighting blob 0.0777 -> 0.0778
     (|M| = 3: 0.0771 -> 0.0772), gourd 0.4184 -> 0.4188 (|M| = 4: 0.8284 -> 0.8287), the ball and
     merl_gourd unchanged. The pairs now come from ``query_pairs`` and the matrix is assembled
-    directly: the same bits at half the time, 1.4 of 2.5 s on the demo's pyramid.)
+    directly: the same bits at half the time, 1.4 of 2.5 s on the demo's pyramid; its rows are
+    filled and sorted by :func:`_fill_symmetric_rows`, the same bits again, 5.9 -> 2.8 s on the
+    2048² object's finest level.)
     """
     firsts, seconds, weights = [], [], []
     for g in np.unique(voxel_group):

@@ -21,6 +21,8 @@ envelope theorem, because the weights minimise the same objective).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit, prange
 
@@ -294,12 +296,78 @@ def _project_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, ridge, o
             sse[li, 1] = max(rr - 2.0 * gr[0] + gram[0, 0], 0.0)
 
 
+def lobe_sharing(basis: np.ndarray, nbasis: np.ndarray, tolerance: float = 1e-12):
+    """Where a cluster's lobe bases are one lobe shape at several widths (the surface
+    projection's group bases: ``C_j = shape · base_j`` per channel), the first of them and each
+    one's ``log(base_j / base_first)``: then ``b_j = (base_j / base_first) b_first`` and one log
+    per channel serves every width (:func:`_basis_values`: the normal equations spent most of their
+    time in one log and one exp per basis, channel and sample).
+
+    Parameters
+    ----------
+    basis : (C, B, 3, P) float64; nbasis : (C,) int.
+
+    Returns
+    -------
+    shared_from : (C,) int64, the first lobe basis (-1: the bases do not share a shape, every
+        basis evaluated on its own); log_ratio : (C, B, 3) float64.
+    """
+    clusters, bases = basis.shape[:2]
+    shared_from = np.full(clusters, -1, np.int64)
+    log_ratio = np.zeros((clusters, bases, 3))
+    if basis.shape[3] != 4:  # one lobe per basis BRDF only
+        return shared_from, log_ratio
+    for k in range(clusters):
+        m = int(nbasis[k])
+        lobed = [j for j in range(m) if np.any(basis[k, j, :, 1:3] != 0)]
+        if len(lobed) < 2 or lobed != list(range(lobed[0], m)) or np.any(basis[k, :lobed[0], :, 1:3] != 0):
+            continue
+        first = basis[k, lobed[0], :, 1:3]  # (3, 2) c_xy, c_z per channel
+        lobes = basis[k, lobed[0]:m, :, 1:3]  # (w, 3, 2)
+        axis = np.argmax(np.abs(first), axis=1)  # the larger coefficient of each channel
+        ref = first[np.arange(3), axis]
+        ratio = np.divide(lobes[:, np.arange(3), axis], ref, out=np.zeros(lobes.shape[:2]), where=ref != 0)
+        expected = ratio[:, :, None] * first[None]
+        if np.any(ratio[:, ref != 0] <= 0) or np.any(np.abs(lobes - expected) > tolerance * np.abs(lobes).max(initial=0)):
+            continue
+        shared_from[k] = lobed[0]
+        log_ratio[k, lobed[0]:m] = np.log(np.where(ratio > 0, ratio, 1.0))
+    return shared_from, log_ratio
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, uz, vals):
+    """``vals (B, 3)``: ``f_r u_z`` of cluster ``k``'s first ``m`` basis BRDFs for one sample
+    (``dxy``, ``dz``, ``uz``), with one log per channel for the lobes :func:`lobe_sharing` found
+    sharing a shape (the same values as :func:`lafortune.brdf_value` to ~1e-14)."""
+    first = shared_from[k]
+    if first < 0:
+        for j in range(m):
+            for c in range(3):
+                vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * uz
+        return
+    for j in range(first):
+        for c in range(3):
+            vals[j, c] = basis[k, j, c, 0] * uz  # no lobe
+    for c in range(3):
+        b = basis[k, first, c, 1] * dxy + basis[k, first, c, 2] * dz
+        if b > 0.0:
+            log_b = math.log(b)
+            for j in range(first, m):
+                e = basis[k, j, c, 3] * (log_ratio[k, j, c] + log_b)
+                vals[j, c] = (basis[k, j, c, 0] + math.exp(min(e, lf._LOG_CLAMP))) * uz
+        else:
+            for j in range(first, m):
+                vals[j, c] = basis[k, j, c, 0] * uz
+
+
 @njit(parallel=prange_only(), cache=True, fastmath=False)
 def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, reference, ata_all, atb_all,
-                             values, first_sample):
+                             values, first_sample, shared_from, log_ratio):
     """M-weighted normal equations ``ata_all (n_sel, B, B)``, ``atb_all (n_sel, B)`` per lumitexel
     (censored samples linearised at ``reference (C, B)``, see :func:`_censored_target`). With a
-    non-empty ``values (S', B, 3)``, each sample's basis values go to row ``s - first_sample``."""
+    non-empty ``values (S', B, 3)``, each sample's basis values go to row ``s - first_sample``.
+    ``shared_from``, ``log_ratio``: :func:`lobe_sharing` of the basis."""
     bmax = basis.shape[1]
     keep_values = values.shape[0] > 0
     n_sel = sel.shape[0]
@@ -313,9 +381,7 @@ def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat,
             m = nbasis[k]
             for s in range(offsets[lum], offsets[lum + 1]):
                 dxy, dz = lf.direction_terms(u, v, s)
-                for j in range(m):
-                    for c in range(3):
-                        vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2]
+                _basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, u[s, 2], vals)
                 if keep_values:
                     for j in range(m):
                         for c in range(3):
@@ -380,13 +446,15 @@ def _pooled_solve_kernel(ata_all, atb_all, cluster, nbasis, neighbours, nweights
 
 
 @njit(parallel=prange_only(), cache=True, fastmath=False)
-def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse, values, first_sample):
+def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse, values, first_sample, shared_from,
+                log_ratio):
     """Plain SSE per lumitexel with its weights (column 0) and with the cluster BRDF alone (1);
     the basis values are read from a non-empty ``values`` (see :func:`_normal_equations_kernel`)."""
     stored = values.shape[0] > 0
     n_sel = sel.shape[0]
     nb = min(_PROJECT_BLOCKS, max(n_sel, 1))
     for blk in prange(nb):
+        vals = np.zeros((basis.shape[1], 3))
         for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
             lum = sel[li]
             k = cluster[li]
@@ -396,18 +464,18 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse, val
             for s in range(offsets[lum], offsets[lum + 1]):
                 if ft._censored(r, s):  # the RMS figures are over uncensored samples
                     continue
-                dxy, dz = lf.direction_terms(u, v, s)
+                if stored:
+                    for j in range(m):
+                        for c in range(3):
+                            vals[j, c] = values[s - first_sample, j, c]
+                else:
+                    dxy, dz = lf.direction_terms(u, v, s)
+                    _basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, u[s, 2], vals)
                 for c in range(3):
-                    if stored:
-                        own = values[s - first_sample, 0, c]
-                        pred = weights[li, 0] * own
-                        for j in range(1, m):
-                            pred += weights[li, j] * values[s - first_sample, j, c]
-                    else:
-                        own = lf.brdf_value(basis[k, 0], c, dxy, dz) * u[s, 2]
-                        pred = weights[li, 0] * own
-                        for j in range(1, m):  # the stored values' products, in their order
-                            pred += weights[li, j] * (lf.brdf_value(basis[k, j], c, dxy, dz) * u[s, 2])
+                    own = vals[0, c]
+                    pred = weights[li, 0] * own
+                    for j in range(1, m):
+                        pred += weights[li, j] * vals[j, c]
                     e0 += (pred - r[s, c]) ** 2
                     e1 += (own - r[s, c]) ** 2
             sse[li, 0] = e0
@@ -435,6 +503,7 @@ def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
     """
     sel = ft._sel(offsets, sel)
     values, first_sample = _value_store(values, offsets, sel, basis.shape[1])
+    sharing = lobe_sharing(basis, nbasis)
     bmax = basis.shape[1]
     ata = np.zeros((len(sel), bmax, bmax))
     atb = np.zeros((len(sel), bmax))
@@ -444,7 +513,7 @@ def normal_equations(basis, nbasis, cluster, offsets, u, v, r,
         for piece in ft.sample_passes(offsets, sel, u, v, r):
             _normal_equations_kernel(basis, nbasis, cluster[piece], sel[piece], offsets, u, v, r,
                                      ft.error_matrix(intensity_weight), reference, ata[piece], atb[piece],
-                                     values, first_sample)
+                                     values, first_sample, *sharing)
     return ata, atb
 
 
@@ -455,12 +524,13 @@ def lumitexel_sse(basis, nbasis, cluster, offsets, u, v, r, weights, sel=None, v
     evaluated)."""
     sel = ft._sel(offsets, sel)
     values, first_sample = _value_store(values, offsets, sel, basis.shape[1])
+    sharing = lobe_sharing(basis, nbasis)
     sse = np.zeros((len(sel), 2))
     with ft.threads_for(ft.sample_count(offsets, sel) * basis.shape[1]):
         weights = np.ascontiguousarray(weights)
         for piece in ft.sample_passes(offsets, sel, u, v, r):
             _sse_kernel(basis, nbasis, cluster[piece], sel[piece], offsets, u, v, r, weights[piece], sse[piece],
-                        values, first_sample)
+                        values, first_sample, *sharing)
     return sse
 
 

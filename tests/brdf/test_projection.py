@@ -206,3 +206,34 @@ def test_censored_samples_enter_the_projection_only_where_under_predicted():
     w_pool, _ = pj.project_pooled(basis, nb, cluster, d.offsets, d.u, d.v, ft.with_censored(low, censored),
                                   neighbours, weights, ridge=0.0)
     np.testing.assert_allclose(w_pool[:, 0], 1.0, rtol=1e-5)
+
+
+def test_group_bases_share_one_log_per_channel_and_keep_their_values():
+    """The surface projection's group bases (one lobe shape at several widths) take the shared-log
+    path (:func:`projection.lobe_sharing`): its basis values equal every basis BRDF evaluated on its
+    own (:func:`lafortune.brdf_value`, the path without sharing), and so does the SSE. The seed's
+    bases (unrelated lobes) are evaluated one by one."""
+    from pipeline.brdf import surface_projection as sp
+
+    params = np.stack([sy.MATERIAL_LIBRARY["red plastic"], sy.MATERIAL_LIBRARY["blue matte"]])
+    params[1, :, 1:3] = [[-0.4, 0.6], [-0.5, 0.7], [0.0, 0.0]]  # a lobe in two channels only
+    params[1, :, 3] = 12.0
+    basis, nbasis, _ = sp.group_bases(params, np.array([0, 1]))
+    shared_from, log_ratio = pj.lobe_sharing(basis, nbasis)
+    assert shared_from.tolist() == [sp.DIFFUSE_BASES] * 2
+    alone = np.full(2, -1, np.int64)
+    rng = np.random.default_rng(1)
+    shared, single = np.zeros((basis.shape[1], 3)), np.zeros((basis.shape[1], 3))
+    for k in (0, 1):
+        for dxy, dz, uz in zip(rng.uniform(-1, 1, 200), rng.uniform(0, 1, 200), rng.uniform(0.05, 1, 200)):
+            pj._basis_values(basis, k, basis.shape[1], shared_from, log_ratio, dxy, dz, uz, shared)
+            pj._basis_values(basis, k, basis.shape[1], alone, log_ratio, dxy, dz, uz, single)
+            np.testing.assert_allclose(shared, single, rtol=1e-10, atol=1e-14)  # exp of n log b: n x its rounding
+    d = sy.make_lumitexels(2, width=16, height=16, seed=7)
+    cluster = (d.material % 2).astype(np.int32)
+    seed_basis, seed_nb = pj.build_bases(params, cluster, d.texel, basis_size=4)
+    assert pj.lobe_sharing(seed_basis, seed_nb)[0].tolist() == [-1, -1]
+    # a lobe that is not the first one's shape scaled: no sharing for that cluster
+    bent = basis.copy()
+    bent[0, -1, 0, 1] *= 1.01
+    assert pj.lobe_sharing(bent, nbasis)[0].tolist() == [-1, sp.DIFFUSE_BASES]

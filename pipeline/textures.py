@@ -233,8 +233,9 @@ def weight_textures(index: np.ndarray, weight_image: np.ndarray, surface: np.nda
     bases = np.shape(weight_image)[-1]
     flat_weights = np.asarray(weight_image).reshape(-1, bases)
     on_surface = np.flatnonzero(np.asarray(surface).ravel())
-    by_cluster = np.argsort(index.ravel()[on_surface], kind="stable")
-    bounds = np.searchsorted(index.ravel()[on_surface][by_cluster], np.arange(clusters + 1))
+    surface_index = index.ravel()[on_surface]
+    by_cluster = np.argsort(surface_index, kind="stable")
+    bounds = np.searchsorted(surface_index[by_cluster], np.arange(clusters + 1))
     texture = np.zeros((height, width, bases), np.float32)
     flat_texture = texture.reshape(-1, bases)
     for cluster in range(clusters):

@@ -203,6 +203,32 @@ def brdf_value(p, c, dxy, dz):
     return val
 
 
+@njit(cache=True, fastmath=False, inline="always")
+def basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, uz, vals):
+    """``vals (B, 3)``: ``f_r u_z`` of cluster ``k``'s first ``m`` basis BRDFs for one sample
+    (``dxy``, ``dz``, ``uz``), with one log per channel for the lobes :func:`projection.lobe_sharing` found
+    sharing a shape (the same values as :func:`brdf_value` to ~1e-14)."""
+    first = shared_from[k]
+    if first < 0:
+        for j in range(m):
+            for c in range(3):
+                vals[j, c] = brdf_value(basis[k, j], c, dxy, dz) * uz
+        return
+    for j in range(first):
+        for c in range(3):
+            vals[j, c] = basis[k, j, c, 0] * uz  # no lobe
+    for c in range(3):
+        b = basis[k, first, c, 1] * dxy + basis[k, first, c, 2] * dz
+        if b > 0.0:
+            log_b = math.log(b)
+            for j in range(first, m):
+                e = basis[k, j, c, 3] * (log_ratio[k, j, c] + log_b)
+                vals[j, c] = (basis[k, j, c, 0] + math.exp(min(e, _LOG_CLAMP))) * uz
+        else:
+            for j in range(first, m):
+                vals[j, c] = basis[k, j, c, 0] * uz
+
+
 @njit(cache=True, fastmath=False)
 def radiance_jacobian_row(p, c, dxy, dz, uz, out):
     """d(f_r u_z)/d p[c, :] for one sample into ``out`` (P,); returns f_r u_z."""

@@ -21,8 +21,6 @@ envelope theorem, because the weights minimise the same objective).
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit, prange
 
@@ -300,7 +298,7 @@ def lobe_sharing(basis: np.ndarray, nbasis: np.ndarray, tolerance: float = 1e-12
     """Where a cluster's lobe bases are one lobe shape at several widths (the surface
     projection's group bases: ``C_j = shape · base_j`` per channel), the first of them and each
     one's ``log(base_j / base_first)``: then ``b_j = (base_j / base_first) b_first`` and one log
-    per channel serves every width (:func:`_basis_values`: the normal equations spent most of their
+    per channel serves every width (:func:`lafortune.basis_values`: the normal equations spent most of their
     time in one log and one exp per basis, channel and sample).
 
     Parameters
@@ -335,32 +333,6 @@ def lobe_sharing(basis: np.ndarray, nbasis: np.ndarray, tolerance: float = 1e-12
     return shared_from, log_ratio
 
 
-@njit(cache=True, fastmath=False, inline="always")
-def _basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, uz, vals):
-    """``vals (B, 3)``: ``f_r u_z`` of cluster ``k``'s first ``m`` basis BRDFs for one sample
-    (``dxy``, ``dz``, ``uz``), with one log per channel for the lobes :func:`lobe_sharing` found
-    sharing a shape (the same values as :func:`lafortune.brdf_value` to ~1e-14)."""
-    first = shared_from[k]
-    if first < 0:
-        for j in range(m):
-            for c in range(3):
-                vals[j, c] = lf.brdf_value(basis[k, j], c, dxy, dz) * uz
-        return
-    for j in range(first):
-        for c in range(3):
-            vals[j, c] = basis[k, j, c, 0] * uz  # no lobe
-    for c in range(3):
-        b = basis[k, first, c, 1] * dxy + basis[k, first, c, 2] * dz
-        if b > 0.0:
-            log_b = math.log(b)
-            for j in range(first, m):
-                e = basis[k, j, c, 3] * (log_ratio[k, j, c] + log_b)
-                vals[j, c] = (basis[k, j, c, 0] + math.exp(min(e, lf._LOG_CLAMP))) * uz
-        else:
-            for j in range(first, m):
-                vals[j, c] = basis[k, j, c, 0] * uz
-
-
 @njit(parallel=prange_only(), cache=True, fastmath=False)
 def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat, reference, ata_all, atb_all,
                              values, first_sample, shared_from, log_ratio):
@@ -381,7 +353,7 @@ def _normal_equations_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, mat,
             m = nbasis[k]
             for s in range(offsets[lum], offsets[lum + 1]):
                 dxy, dz = lf.direction_terms(u, v, s)
-                _basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, u[s, 2], vals)
+                lf.basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, u[s, 2], vals)
                 if keep_values:
                     for j in range(m):
                         for c in range(3):
@@ -470,7 +442,7 @@ def _sse_kernel(basis, nbasis, cluster, sel, offsets, u, v, r, weights, sse, val
                             vals[j, c] = values[s - first_sample, j, c]
                 else:
                     dxy, dz = lf.direction_terms(u, v, s)
-                    _basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, u[s, 2], vals)
+                    lf.basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, u[s, 2], vals)
                 for c in range(3):
                     own = vals[0, c]
                     pred = weights[li, 0] * own

@@ -213,6 +213,7 @@ def test_group_bases_share_one_log_per_channel_and_keep_their_values():
     path (:func:`projection.lobe_sharing`): its basis values equal every basis BRDF evaluated on its
     own (:func:`lafortune.brdf_value`, the path without sharing), and so does the SSE. The seed's
     bases (unrelated lobes) are evaluated one by one."""
+    from pipeline.brdf import lafortune as lf
     from pipeline.brdf import surface_projection as sp
 
     params = np.stack([sy.MATERIAL_LIBRARY["red plastic"], sy.MATERIAL_LIBRARY["blue matte"]])
@@ -226,8 +227,8 @@ def test_group_bases_share_one_log_per_channel_and_keep_their_values():
     shared, single = np.zeros((basis.shape[1], 3)), np.zeros((basis.shape[1], 3))
     for k in (0, 1):
         for dxy, dz, uz in zip(rng.uniform(-1, 1, 200), rng.uniform(0, 1, 200), rng.uniform(0.05, 1, 200)):
-            pj._basis_values(basis, k, basis.shape[1], shared_from, log_ratio, dxy, dz, uz, shared)
-            pj._basis_values(basis, k, basis.shape[1], alone, log_ratio, dxy, dz, uz, single)
+            lf.basis_values(basis, k, basis.shape[1], shared_from, log_ratio, dxy, dz, uz, shared)
+            lf.basis_values(basis, k, basis.shape[1], alone, log_ratio, dxy, dz, uz, single)
             np.testing.assert_allclose(shared, single, rtol=1e-10, atol=1e-14)  # exp of n log b: n x its rounding
     d = sy.make_lumitexels(2, width=16, height=16, seed=7)
     cluster = (d.material % 2).astype(np.int32)

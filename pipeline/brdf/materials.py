@@ -9,8 +9,9 @@ Steps (``MaterialFit.timings`` keys)
              lumitexels (highlight-biased again), the extra lobe tried when ``lobes="auto"``,
              then one more eq. 5 assignment of all lumitexels
     labels   coherent labels over the surface (:mod:`labels`, ``coherent_labels``): graph cuts
-             alternated with refits, the clusters' lobe-free twins among the candidates; kept
-             only where they predict held-out shots better than the clusters
+             alternated with refits, the clusters' lobe-free twins among the candidates, less
+             any label made of other labels' highlight texels; kept only where they predict
+             held-out shots better than the clusters
     project  seed 7: per-cluster bases, NNLS weights for every lumitexel; with shots known, a
              cluster keeps them only where they predict held-out shots better than its BRDF
     pfa      seed 7.1: bases refined on up to ``pfa_subset`` lumitexels per cluster, everything
@@ -266,6 +267,9 @@ class MaterialFit:
     labels_screened_on: int = 0
     """Coherent labels: lumitexels of the thinned copy they were first tried on (an object of
     more than ``materials.LABELS_SCREENED_ABOVE``); 0 when the whole object was the only run."""
+    labels_dropped: int = 0
+    """Coherent labels: labels made of other labels' highlight texels, dropped because they
+    predicted those texels' held-out samples no better (``materials._without_highlight_labels``)."""
     peak_capped_texels: float = 0.0
     """Fraction of lumitexels whose lobes :func:`plausibility.cap_peaks` scaled down."""
     projected: list = field(default_factory=list)
@@ -542,6 +546,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         energy_scaled_texels=float(energy.get("scaled_texels", 0.0)), peak_capped_texels=float(peak_capped),
         labels_kept=label_figures.get("labels_kept"), labels_heldout_gain=label_figures.get("labels_heldout_gain"),
         labels_screened_on=int(label_figures.get("labels_screened_on", 0)),
+        labels_dropped=int(label_figures.get("labels_dropped", 0)),
         projected=[bool(x) for x in projected])
 
 
@@ -673,17 +678,17 @@ def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cf
             if len(cluster) > LABELS_SCREENED_ABOVE else None)
     thinned = None if rows is None else shot_split(rows)
     if thinned is not None:
-        _, _, gain = _checked_labels(params, cluster[rows], position[rows], thinned, lobes, cfg,
-                                     lambda f: progress(0.25 * f))
+        _, _, gain, _ = _checked_labels(params, cluster[rows], position[rows], thinned, lobes, cfg,
+                                        lambda f: progress(0.25 * f))
         screened_on = len(rows)
         if not gain > cfg.validation_margin:
             return params, cluster, {"labels_kept": False, "labels_heldout_gain": gain, "labels_screened_on": screened_on}
     whole_progress = progress if thinned is None else (lambda f: progress(0.25 + 0.75 * f))
     split = shot_split()
     data = split if split is not None else ((offsets, u, v, r), None)
-    label_params, labels, gain = _checked_labels(params, cluster, position, data, lobes, cfg, whole_progress)
+    label_params, labels, gain, dropped = _checked_labels(params, cluster, position, data, lobes, cfg, whole_progress)
     figures = {"labels_kept": gain is None or gain > cfg.validation_margin, "labels_heldout_gain": gain,
-               "labels_screened_on": screened_on}
+               "labels_screened_on": screened_on, "labels_dropped": dropped}
     if not figures["labels_kept"]:
         return params, cluster, figures
     refined = ft.refit_labels(offsets, u, v, r, label_params, labels, lobes, cfg.refit_size, cfg.final_evals,
@@ -693,8 +698,10 @@ def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cf
 
 
 def _checked_labels(params, cluster, position, split, lobes, cfg: MaterialFitConfig, progress):
-    """Labels found on ``split[0]`` (kept shots) and their held-out gain on ``split[1]`` (None:
-    no held-out shots, no gain). Returns (label BRDFs, labels (L,), gain)."""
+    """Labels found on ``split[0]`` (kept shots), without the labels made of other labels'
+    highlight texels (:func:`_without_highlight_labels`), and their held-out gain on ``split[1]``
+    (None: no held-out shots, no gain, nothing dropped). Returns (label BRDFs, labels (L,), gain,
+    labels dropped)."""
     candidates = np.concatenate([params, lf.without_lobes(params)])  # the matte twin of each
     twin_of = np.r_[np.full(len(params), -1), np.arange(len(params))]
     data, held = split
@@ -703,7 +710,9 @@ def _checked_labels(params, cluster, position, split, lobes, cfg: MaterialFitCon
         refit_size=cfg.refit_size, refit_evals=cfg.refit_evals, intensity_weight=cfg.intensity_weight,
         seed=cfg.seed, progress=progress, revive_dead_lobes=cfg.revive_dead_lobes)
     if held is None:
-        return label_params, labels, None
+        return label_params, labels, None, 0
+    found = len(label_params)
+    label_params, labels = _without_highlight_labels(label_params, labels, data, held, cfg)
     counts = np.diff(held[0]).astype(np.float64)
 
     def heldout_sse(brdfs, assignment):
@@ -716,7 +725,59 @@ def _checked_labels(params, cluster, position, split, lobes, cfg: MaterialFitCon
     assigned = np.argmin(ft.lumitexel_errors(params, *data, intensity_weight=cfg.intensity_weight), axis=1)
     assigned = np.where(kept_counts > 0, assigned, cluster)
     before, after = heldout_sse(params, assigned), heldout_sse(label_params, labels)
-    return label_params, labels, 1.0 - after / before if before > 0 else 0.0
+    return label_params, labels, 1.0 - after / before if before > 0 else 0.0, found - len(label_params)
+
+
+def _without_highlight_labels(label_params, labels, kept, held, cfg: MaterialFitConfig):
+    """The labels without those made of other labels' highlight texels.
+
+    A lumitexel whose samples probed a lobe decides its label alone (its residuals outweigh any
+    Potts cost, :mod:`labels`), so the highlight texels of a material whose lobe is stronger or
+    sharper there than on average can form a label of their own, in specks over the surface. Such a
+    label fits the kept samples it was refitted on, not the shots it never saw. So a lobed label
+    most of whose lumitexels probed its lobe (in their kept samples) is dropped when its BRDF
+    predicts those lumitexels' held-out samples no better than the labels they would otherwise
+    take (each the other label that fits its kept samples best), smallest label first. Measured
+    on the gourd with |M| = 4: a label of 4 405 silver and enamel highlight texels in 285 specks
+    (holes in a held-out highlight) predicted its texels' held-out samples 30x worse than the
+    labels around them. A label of whole regions (most of its texels never saw its highlight:
+    the blob's gold predicts its held-out highlights worse than a broader gold label, and the
+    surface projection needs both) and a lobe-free one are never dropped here.
+
+    Parameters
+    ----------
+    label_params : (C, 3, P) float; labels : (L,) int.
+    kept, held : ``(offsets, u, v, r)`` of the kept and the held-out shots' samples.
+
+    Returns
+    -------
+    label_params : (C', 3, P); labels : (L,) int32, renumbered.
+    """
+    labels = np.asarray(labels, np.int32).copy()
+    n_labels = len(label_params)
+    if n_labels < 2:
+        return label_params, labels
+    probed = lb.lobe_probed(label_params, kept[0], kept[1], kept[2])
+    has_lobe = pl.lobe_peaks(label_params)[1] > 0
+    kept_errors = held_errors = None
+    alive = np.ones(n_labels, bool)
+    for label in np.argsort(np.bincount(labels, minlength=n_labels), kind="stable"):
+        others = np.flatnonzero(alive & (np.arange(n_labels) != label))
+        rows = np.flatnonzero(labels == label)
+        if len(others) == 0 or len(rows) == 0 or not has_lobe[label] or not probed[rows, label].mean() > 0.5:
+            continue
+        if kept_errors is None:  # only when some label is made of highlight texels
+            kept_errors = ft.lumitexel_errors(label_params, *kept, intensity_weight=cfg.intensity_weight)
+            held_errors = ft.lumitexel_errors(label_params, *held, intensity_weight=cfg.intensity_weight)
+            held_counts = np.diff(held[0]).astype(np.float64)
+        instead = others[np.argmin(kept_errors[rows][:, others], axis=1)]
+        own = float((held_errors[rows, label] * held_counts[rows]).sum())
+        merged = float((held_errors[rows, instead] * held_counts[rows]).sum())
+        if not own < merged:
+            labels[rows] = instead
+            alive[label] = False
+    used, labels = np.unique(labels, return_inverse=True)
+    return label_params[used], labels.astype(np.int32)
 
 
 def _cluster(offsets, u, v, r, sel, lobes, cfg: MaterialFitConfig, report, split):

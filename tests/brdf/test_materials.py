@@ -280,3 +280,53 @@ def test_labels_of_a_large_object_are_first_tried_on_a_thinned_copy(monkeypatch)
     one = mt.fit_materials(d.offsets, d.u, d.v, d.r, d.texel, mt.MaterialFitConfig(**{**base, "materials": 1}),
                            position=position, sample_shot=shot)
     assert one.labels_kept is False and sizes == [1500] and one.labels_screened_on == 1500
+
+
+# --------------------------------------------------------------------------- labels made of highlights
+ENAMEL = np.array([[0.14, -1.0, 1.0, 60.0], [0.03, -1.0, 1.0, 60.0], [0.02, -1.0, 1.0, 60.0]])
+#: a sharper, stronger lobe of the same colour: what a label of the enamel's brightest highlight
+#: texels looks like
+SHARP = np.array([[0.14, -1.02, 1.02, 150.0], [0.03, -1.02, 1.02, 150.0], [0.02, -1.02, 1.02, 150.0]])
+
+
+def _kept_and_held(materials, seed=0):
+    """Synthetic lumitexels whose samples alternate between a kept and a held-out half."""
+    from pipeline.brdf import fitting as ft
+
+    data = sy.make_lumitexels(materials, width=40, height=40, samples=(10, 14), noise=0.01, variation=0.05,
+                              highlight_fraction=0.3, patches_per_material=2, seed=seed)
+    parity = np.arange(len(data.u)) % 2
+    kept, held = ft.split_by_shot(data.offsets, data.u, data.v, data.r, parity, 2, fold=1)
+    return data, kept, held
+
+
+def _probed_by(params, kept):
+    from pipeline.brdf import labels as lb
+
+    return lb.lobe_probed(params[None], kept[0], kept[1], kept[2])[:, 0]
+
+
+def test_a_label_of_one_materials_highlight_texels_is_dropped():
+    """The enamel's highlight texels put in a label of their own, with a lobe they do not have:
+    it predicts their held-out samples worse than the enamel does, so they go back to it."""
+    data, kept, held = _kept_and_held(np.stack([ENAMEL]))
+    labels = _probed_by(SHARP, kept).astype(np.int32)  # the texels that saw the sharp lobe
+    assert 0.1 < labels.mean() < 0.9
+    params, out = mt._without_highlight_labels(np.stack([ENAMEL, SHARP]), labels, kept, held, mt.MaterialFitConfig())
+    assert len(params) == 1 and np.allclose(params[0], ENAMEL) and np.all(out == 0)
+
+
+def test_a_label_of_a_real_material_stays_even_where_its_texels_saw_highlights():
+    """The same labels where those texels really are of the sharper material (each texel's data
+    from its true material): the label predicts their held-out samples better and stays, and so
+    does a lobe-free label whatever it predicts."""
+    data, kept, held = _kept_and_held(np.stack([ENAMEL, SHARP]))
+    labels = data.material.astype(np.int32)
+    assert _probed_by(SHARP, kept)[labels == 1].mean() > 0.5  # the rule's premise holds here
+    params, out = mt._without_highlight_labels(np.stack([ENAMEL, SHARP]), labels, kept, held, mt.MaterialFitConfig())
+    assert len(params) == 2 and np.array_equal(out, labels)
+    lobe_free = SHARP.copy()
+    lobe_free[:, 1:] = [0.0, 0.0, 1.0]
+    params, out = mt._without_highlight_labels(np.stack([ENAMEL, lobe_free]), labels, kept, held,
+                                               mt.MaterialFitConfig())
+    assert len(params) == 2 and np.array_equal(out, labels)

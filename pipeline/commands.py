@@ -6,7 +6,6 @@ of :mod:`pipeline.cli` (which imports this module).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys

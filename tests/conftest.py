@@ -8,7 +8,6 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import pipeline  # noqa: F401  (registers the USD schema before any stage is opened)

@@ -2,8 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
-from pxr import Gf, Usd, UsdGeom
+from pxr import Usd, UsdGeom
 
 from pipeline import conventions, usdio
 from pipeline.cli import main

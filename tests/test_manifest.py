@@ -134,7 +134,7 @@ def test_mesh_non_finite_vertex_refused_naming_it(small_capture, tmp_path, capsy
     vertices = mesh.vertices.copy()
     vertices[1234, 2] = value
     write_ply(path, vertices, mesh.faces, mesh.normals)
-    _ingest_fails(small_capture, tmp_path, capsys, "mesh", "mesh.ply", f"vertex 1234 = [",
+    _ingest_fails(small_capture, tmp_path, capsys, "mesh", "mesh.ply", "vertex 1234 = [",
                   f"{value}]", "NaN or infinite")
 
 

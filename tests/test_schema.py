@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 import pipeline  # registers plugins/usd before pxr builds its schema registry
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdValidation, Vt

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdUtils, Vt
+from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils, Vt
 
 from .. import textures, usdio
 from ..exports import openpbr
@@ -434,9 +434,9 @@ def run(ctx, config: Config) -> dict:
     inputs = read_inputs(ctx.stage, ctx.name)
     folder = ctx.output_dir("maps")
     maps = write_maps(folder, inputs, config)
-    material = author_material(ctx.stage, ctx.name, inputs, ctx.asset_path(maps.index),
-                               [ctx.asset_path(p) for p in maps.weights],
-                               {key: ctx.asset_path(p) for key, p in maps.preview.items()})
+    author_material(ctx.stage, ctx.name, inputs, ctx.asset_path(maps.index),
+                    [ctx.asset_path(p) for p in maps.weights],
+                    {key: ctx.asset_path(p) for key, p in maps.preview.items()})
     clusters, bases, lobes = inputs.shape
     figures = {"clusters": clusters, "basis": bases, "lobes": lobes,
                "texture_width": inputs.width, "texture_height": inputs.height,

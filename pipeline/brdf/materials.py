@@ -269,7 +269,8 @@ class MaterialFit:
     more than ``materials.LABELS_SCREENED_ABOVE``); 0 when the whole object was the only run."""
     labels_dropped: int = 0
     """Coherent labels: labels made of other labels' highlight texels, dropped because they
-    predicted those texels' held-out samples no better (``materials._without_highlight_labels``)."""
+    predicted those texels' held-out samples no better (``materials._without_highlight_labels``;
+    on the thinned copy when the labels were rejected there)."""
     peak_capped_texels: float = 0.0
     """Fraction of lumitexels whose lobes :func:`plausibility.cap_peaks` scaled down."""
     projected: list = field(default_factory=list)
@@ -644,8 +645,8 @@ def _assigned_sse_total(params, offsets, u, v, r, intensity_weight) -> float:
 LABELS_SCREENED_ABOVE = 1 << 20
 #: Lumitexels of that thinned copy: the held-out gain is a mean over its texels, and the copy
 #: is the size of the objects the whole-object run is judged on (the shared captures: 34 k to
-#: 558 k lumitexels). On the 24 x 2048^2 object the gain was -17.9 % on 2^20 texels, -6.8 % on 2^19 and
-#: -7.4 % on the whole object; the screen's cost (the copy's graph cut on every texel, its data
+#: 558 k lumitexels). On the 24 x 2048^2 object the gain was -17.9 % on 2^20 texels, -6.8 % on 2^19 (-5.1 %
+#: once labels of highlight texels are dropped) and -7.4 % on the whole object; the screen's cost (the copy's graph cut on every texel, its data
 #: terms) about halves.
 LABELS_SCREEN_SIZE = 1 << 19
 
@@ -678,11 +679,12 @@ def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cf
             if len(cluster) > LABELS_SCREENED_ABOVE else None)
     thinned = None if rows is None else shot_split(rows)
     if thinned is not None:
-        _, _, gain, _ = _checked_labels(params, cluster[rows], position[rows], thinned, lobes, cfg,
-                                        lambda f: progress(0.25 * f))
+        _, _, gain, dropped = _checked_labels(params, cluster[rows], position[rows], thinned, lobes, cfg,
+                                              lambda f: progress(0.25 * f))
         screened_on = len(rows)
         if not gain > cfg.validation_margin:
-            return params, cluster, {"labels_kept": False, "labels_heldout_gain": gain, "labels_screened_on": screened_on}
+            return params, cluster, {"labels_kept": False, "labels_heldout_gain": gain, "labels_screened_on": screened_on,
+                                     "labels_dropped": dropped}
     whole_progress = progress if thinned is None else (lambda f: progress(0.25 + 0.75 * f))
     split = shot_split()
     data = split if split is not None else ((offsets, u, v, r), None)

@@ -645,9 +645,9 @@ def _assigned_sse_total(params, offsets, u, v, r, intensity_weight) -> float:
 LABELS_SCREENED_ABOVE = 1 << 20
 #: Lumitexels of that thinned copy: the held-out gain is a mean over its texels, and the copy
 #: is the size of the objects the whole-object run is judged on (the shared captures: 34 k to
-#: 558 k lumitexels). On the 24 x 2048^2 object the gain was -17.9 % on 2^20 texels, -6.8 % on 2^19 (-5.1 %
-#: once labels of highlight texels are dropped) and -7.4 % on the whole object; the screen's cost (the copy's graph cut on every texel, its data
-#: terms) about halves.
+#: 558 k lumitexels). On the 24 x 2048^2 object the gain was -17.9 % on 2^20 texels, -6.8 % on
+#: 2^19 (-5.1 % once labels of highlight texels are dropped) and -7.4 % on the whole object; the
+#: screen's cost (the copy's graph cut on every texel, its data terms) about halves.
 LABELS_SCREEN_SIZE = 1 << 19
 
 

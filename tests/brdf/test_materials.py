@@ -6,6 +6,8 @@ import pytest
 from pipeline.brdf import materials as mt
 from pipeline.brdf import synthetic as sy
 
+from test_labels import ENAMEL  # the twins' glossy material
+
 
 @pytest.fixture(scope="module")
 def data():
@@ -283,7 +285,6 @@ def test_labels_of_a_large_object_are_first_tried_on_a_thinned_copy(monkeypatch)
 
 
 # --------------------------------------------------------------------------- labels made of highlights
-ENAMEL = np.array([[0.14, -1.0, 1.0, 60.0], [0.03, -1.0, 1.0, 60.0], [0.02, -1.0, 1.0, 60.0]])
 #: a sharper, stronger lobe of the same colour: what a label of the enamel's brightest highlight
 #: texels looks like
 SHARP = np.array([[0.14, -1.02, 1.02, 150.0], [0.03, -1.02, 1.02, 150.0], [0.02, -1.02, 1.02, 150.0]])

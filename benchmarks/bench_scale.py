@@ -114,13 +114,17 @@ def machine_reference(repeats: int = 50) -> dict:
     This VM's cores are shared: the same code took 1.7x longer on some hours than on others, on
     every stage at once. The reference, taken just before the sizes run, says how fast the
     machine was then (idle here: ~12 ms on one thread, ~6 ms on two), so timings taken at
-    different hours can be compared."""
+    different hours can be compared. The kernel is a frozen copy (:mod:`reference_kernel`), so
+    the figure means the same however the product's kernels change; its result is checked
+    against the product's objective."""
     import numba
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
     from pipeline.brdf import fitting as ft
     from pipeline.brdf import synthetic
+
+    import reference_kernel
 
     data = synthetic.make_lumitexels(3, 160, 125, samples=(7, 11), seed=0)
     offsets = ft._offsets(data.offsets)
@@ -133,12 +137,15 @@ def machine_reference(repeats: int = 50) -> dict:
     threads = numba.get_num_threads()
     for count in sorted({1, min(2, threads), threads}):
         numba.set_num_threads(count)
-        ft._combo_kernel(params, weights, sel, offsets, u, v, r, mat, True)  # compiled / warm
+        frozen = reference_kernel.objective_and_gradient(params, weights, sel, offsets, u, v, r, mat)  # compiled
         start = time.perf_counter()
         for _ in range(repeats):
-            ft._combo_kernel(params, weights, sel, offsets, u, v, r, mat, True)
+            reference_kernel.objective_and_gradient(params, weights, sel, offsets, u, v, r, mat)
         out[f"ms_{count}_threads"] = round((time.perf_counter() - start) / repeats * 1e3, 2)
     numba.set_num_threads(threads)
+    product = ft._combo_kernel(params, weights, sel, offsets, u, v, r, mat, True)
+    if not (np.isclose(frozen[0], product[0], rtol=1e-12) and np.allclose(frozen[1], product[1], rtol=1e-10)):
+        raise RuntimeError("the frozen reference kernel no longer computes the fit objective")
     print("machine reference (fit objective + gradient, " + f"{out['samples']:,} samples): "
           + ", ".join(f"{k.split('_')[1]} thread(s) {v} ms" for k, v in out.items() if k.startswith("ms_")), flush=True)
     return out

@@ -132,13 +132,13 @@ def _sum_blocks(acc):
     return out
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def _censored(r, s):
     """Sample ``s`` is censored (``r`` has a fourth, flag column and it is non-zero)."""
     return r.shape[1] > 3 and r[s, 3] != 0.0
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def _jac_into(params, j, c, dxy, dz, uz, jac):
     """jac[j, c, :] = d(f_c u_z)/d params[j, c, :] (explicit indexing, no views); returns f_c u_z."""
     k = (params.shape[2] - 1) // 3

@@ -175,7 +175,12 @@ def energy_constraint(params: np.ndarray, log_n: bool = True):
 
 
 # --------------------------------------------------------------------------- numba kernels
-@njit(cache=True, fastmath=False)
+# The per-sample helpers below are inlined into the kernels that call them (``inline="always"``,
+# numba's own IR inlining). Called as separate njit functions they go through numba's calling
+# convention (array structs, an error status) on every sample, which LLVM does not undo: the
+# assignment's per-lumitexel errors ran 1.7x faster inlined, the fit objective 1.1-1.2x, with
+# the same bits (the same operations in the same order) and no longer compile time.
+@njit(cache=True, fastmath=False, inline="always")
 def _lobe_power(b, n):
     """``b^n`` for b > 0 through exp(n log b), clamped to stay finite."""
     e = n * math.log(b)
@@ -184,14 +189,14 @@ def _lobe_power(b, n):
     return math.exp(e)
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def direction_terms(u, v, s):
     """What eq. 2 needs of sample ``s``'s directions ``u, v (S, 3)``: ``(ux vx + uy vy, uz vz)``,
     in float64 even for float32 data (one home for the kernels' dot products)."""
     return float(u[s, 0]) * v[s, 0] + float(u[s, 1]) * v[s, 1], float(u[s, 2]) * v[s, 2]
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def brdf_value(p, c, dxy, dz):
     """f_r of channel ``c`` of one BRDF ``p`` (3, P) given ``dxy = ux vx + uy vy``, ``dz = uz vz``."""
     k = (p.shape[1] - 1) // 3
@@ -229,7 +234,7 @@ def basis_values(basis, k, m, shared_from, log_ratio, dxy, dz, uz, vals):
                 vals[j, c] = basis[k, j, c, 0] * uz
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def radiance_jacobian_row(p, c, dxy, dz, uz, out):
     """d(f_r u_z)/d p[c, :] for one sample into ``out`` (P,); returns f_r u_z."""
     k = (p.shape[1] - 1) // 3

@@ -155,7 +155,7 @@ def nnls_batch(a, b) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- projection
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def _censored_target(vals, r0, r1, r2, reference, m):
     """Eq. 7 target of a censored sample (its ``r`` a lower bound; see :mod:`fitting`).
 

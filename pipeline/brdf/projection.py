@@ -32,21 +32,25 @@ _PROJECT_BLOCKS = 512
 
 
 # --------------------------------------------------------------------------- NNLS
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
 def _solve_passive(ata, atb, passive, m, z, a, b):
-    """z = solution of ata[P, P] z_P = atb[P] (z = 0 off P), Gaussian elimination with pivoting."""
-    idx = np.empty(m, np.int64)
+    """z = solution of ata[P, P] z_P = atb[P] (z = 0 off P), Gaussian elimination with pivoting.
+
+    The passive set is walked through its flags, not gathered into an index array: that array
+    was allocated on every call (a few per lumitexel), a heap allocation in the projection's
+    innermost loop."""
     k = 0
-    for j in range(m):
-        z[j] = 0.0
-        if passive[j]:
-            idx[k] = j
+    for row in range(m):
+        z[row] = 0.0
+        if passive[row]:
+            b[k] = atb[row]
+            i = 0
+            for col in range(m):
+                if passive[col]:
+                    a[k, i] = ata[row, col]
+                    i += 1
+            a[k, k] += 1e-13 * ata[row, row] + 1e-300  # ridge against exactly singular sets
             k += 1
-    for i in range(k):
-        b[i] = atb[idx[i]]
-        for j in range(k):
-            a[i, j] = ata[idx[i], idx[j]]
-        a[i, i] += 1e-13 * ata[idx[i], idx[i]] + 1e-300  # ridge against exactly singular sets
     for col in range(k):
         piv = col
         for i in range(col + 1, k):
@@ -70,8 +74,11 @@ def _solve_passive(ata, atb, passive, m, z, a, b):
         for j in range(i + 1, k):
             s -= a[i, j] * b[j]
         b[i] = s / a[i, i] if a[i, i] != 0.0 else 0.0
-    for i in range(k):
-        z[idx[i]] = b[i]
+    i = 0
+    for row in range(m):
+        if passive[row]:
+            z[row] = b[i]
+            i += 1
 
 
 @njit(cache=True, fastmath=False)
@@ -732,19 +739,52 @@ def refine_basis(basis_k, offsets, u, v, r, members, iterations: int = 30,
 # --------------------------------------------------------------------------- wide pooling
 def stack_normal_equations(ata, atb):
     """``(n, B, B)`` symmetric normal matrices and ``(n, B)`` right-hand sides as one ``(n, q)``
-    array (upper triangle, then right-hand side) that pools by plain sums or linear filters."""
-    iu, ju = np.triu_indices(ata.shape[-1])
-    return np.concatenate([ata[:, iu, ju], atb], axis=1)
+    float64 array (upper triangle row by row, then right-hand side) that pools by plain sums or
+    linear filters."""
+    ata = np.ascontiguousarray(ata, dtype=np.float64)
+    atb = np.ascontiguousarray(atb, dtype=np.float64)
+    b = atb.shape[1]
+    stack = np.empty((len(atb), b * (b + 1) // 2 + b))
+    _stack_kernel(ata, atb, stack)
+    return stack
 
 
 def unstack_normal_equations(stack):
     """Inverse of :func:`stack_normal_equations`: ``(ata (n, B, B), atb (n, B))`` float64."""
+    stack = np.ascontiguousarray(stack, dtype=np.float64)
     b = int(round((np.sqrt(9 + 8 * stack.shape[1]) - 3) / 2))  # q = B (B + 1) / 2 + B
-    iu, ju = np.triu_indices(b)
-    a = np.zeros((len(stack), b, b))
-    a[:, iu, ju] = stack[:, :len(iu)]
-    a[:, ju, iu] = stack[:, :len(iu)]
-    return a, np.ascontiguousarray(stack[:, len(iu):])
+    ata, atb = np.empty((len(stack), b, b)), np.empty((len(stack), b))
+    _unstack_kernel(stack, ata, atb)
+    return ata, atb
+
+
+# Element copies in a prange loop rather than numpy's fancy indexing (``ata[:, iu, ju]``): the
+# same values, 8x faster (issue 19: the stacking of 7.5 M lumitexels' equations took 14 s).
+@njit(parallel=prange_only(), cache=True, fastmath=False)
+def _stack_kernel(ata, atb, stack):
+    b = atb.shape[1]
+    for i in prange(atb.shape[0]):
+        q = 0
+        for j in range(b):
+            for k in range(j, b):
+                stack[i, q] = ata[i, j, k]
+                q += 1
+        for j in range(b):
+            stack[i, q + j] = atb[i, j]
+
+
+@njit(parallel=prange_only(), cache=True, fastmath=False)
+def _unstack_kernel(stack, ata, atb):
+    b = atb.shape[1]
+    for i in prange(stack.shape[0]):
+        q = 0
+        for j in range(b):
+            for k in range(j, b):
+                ata[i, j, k] = stack[i, q]
+                ata[i, k, j] = stack[i, q]
+                q += 1
+        for j in range(b):
+            atb[i, j] = stack[i, q + j]
 
 
 def _box_pool(values, cluster, texel, n_clusters, radius, passes=2):

@@ -340,16 +340,32 @@ def _fit_kernel(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_
     n = cluster.shape[0]
     for block in prange((n + FIT_BLOCK - 1) // FIT_BLOCK):
         y = np.empty((3, proj.shape[3], 3))
+        have = np.zeros(proj.shape[3], np.bool_)
         colour = np.empty(3)
         errors = np.empty(pair.shape[0])
         for t in range(block * FIT_BLOCK, min(n, (block + 1) * FIT_BLOCK)):
             _fit_one(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_ab, c_bb, c_alpha, c_beta,
-                     c_metal, cluster[t], weights[t], shape, step, y, colour, errors, t, out_g, base, sse, total)
+                     c_metal, cluster[t], weights[t], shape, step, y, have, colour, errors, t, out_g, base, sse, total)
+
+
+@njit(cache=True, inline="always")
+def _project_row(proj, c, w, ir, y, have):
+    """``y[:, ir, :]``: texel weights ``w (B,)`` times roughness row ``ir`` of cluster ``c``'s
+    projections (summed over the bases in order: the same bits as all rows at once); once per row."""
+    if have[ir]:
+        return
+    for ch in range(3):
+        for term in range(3):
+            acc = 0.0
+            for k in range(w.shape[0]):
+                acc += w[k] * proj[c, ch, k, ir, term]
+            y[ch, ir, term] = acc
+    have[ir] = True
 
 
 @njit(cache=True)
 def _fit_one(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_ab, c_bb, c_alpha, c_beta, c_metal,
-             c, w, shape, step, y, colour, errors, t, out_g, base, sse, total):
+             c, w, shape, step, y, have, colour, errors, t, out_g, base, sse, total):
     """:func:`_fit_kernel` for texel ``t`` of cluster ``c`` and weights ``w (B,)``. The coarse
     errors are the sums of :func:`_grid_error`, in the same order (same bits)."""
     nr, nm, nf = shape[0], shape[1], shape[2]
@@ -359,15 +375,13 @@ def _fit_one(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_ab,
         for i in range(w.shape[0]):
             for j in range(w.shape[0]):
                 yy[ch] += w[i] * w[j] * gram[c, ch, i, j]
-        for ir in range(nr):
-            for term in range(3):
-                y[ch, ir, term] = 0.0
-        for k in range(w.shape[0]):
-            wk = w[k]
-            for ir in range(nr):
-                for term in range(3):
-                    y[ch, ir, term] += wk * proj[c, ch, k, ir, term]
     total[t] = yy[0] + yy[1] + yy[2]
+    # the projections ``y`` of the roughness rows the search reads only: the coarse rows, then
+    # the few around the coarse optimum (20 of 49: the projections were half of each texel's work)
+    for ir in range(nr):
+        have[ir] = False
+    for row in range(rows.shape[0]):
+        _project_row(proj, c, w, rows[row], y, have)
     best = np.inf
     best_g = 0
     for row in range(rows.shape[0]):
@@ -391,6 +405,7 @@ def _fit_one(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_ab,
     j0 = (best_g // nf) % nm
     k0 = best_g % nf
     for i in range(max(0, i0 - step[0] + 1), min(nr, i0 + step[0])):
+        _project_row(proj, c, w, i, y, have)
         for j in range(max(0, j0 - step[1] + 1), min(nm, j0 + step[1])):
             for k in range(max(0, k0 - step[2] + 1), min(nf, k0 + step[2])):
                 g = (i * nm + j) * nf + k

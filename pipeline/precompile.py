@@ -6,9 +6,10 @@ were restructured; issue 19). ``svbrdf precompile`` (which ``make venv`` runs on
 installing) calls :func:`pipeline.brdf.materials.fit_materials` on a small synthetic set of
 lumitexels, once per projection mode and with censored samples, surface positions and shots,
 so every kernel the fit stage uses is compiled for the very argument types it passes (the
-lumitexel arrays read-only, see :func:`pipeline.brdf.fitting.readonly`). The kernels land in
-the package's cache (:mod:`pipeline._numba_cache`): keyed by the kernel modules' contents, so a
-fresh clone or venv of the same code reuses them, and any edit of a kernel recompiles.
+lumitexel arrays read-only, see :func:`pipeline.brdf.fitting.readonly`), then the asset stage's
+GGX fallback fit on its result. The kernels land in the package's cache
+(:mod:`pipeline._numba_cache`): keyed by the kernel modules' contents, so a fresh clone or venv
+of the same code reuses them, and any edit of a kernel recompiles.
 """
 from __future__ import annotations
 
@@ -36,12 +37,17 @@ def _synthetic_capture(seed: int = 0):
 def precompile() -> float:
     """Run the fit on synthetic lumitexels in every mode the stage uses; seconds taken."""
     from .brdf import fitting as ft
+    from .brdf import ggx
     from .brdf.materials import MaterialFitConfig, fit_materials
 
     start = time.perf_counter()
     data, position, sample_shot, censored = _synthetic_capture()
     arrays = [ft.readonly(np.ascontiguousarray(a)) for a in (data.offsets, data.u, data.v, data.r)]
-    configs = [MaterialFitConfig(), MaterialFitConfig(projection="texture", materials=2, lobes=2, coherent_labels=False)]
+    # the second run also draws its subsets (fewer lumitexels than the set: the highlight score
+    # then runs, as on every real object)
+    configs = [MaterialFitConfig(), MaterialFitConfig(projection="texture", materials=2, lobes=2, coherent_labels=False,
+                                                      subset_size=1000, refit_size=500)]
     for config in configs:
-        fit_materials(*arrays, data.texel, config, position=position, censored=censored, sample_shot=sample_shot)
+        fit = fit_materials(*arrays, data.texel, config, position=position, censored=censored, sample_shot=sample_shot)
+    ggx.fit_blends(fit.basis_params, fit.cluster, fit.weights)  # the asset stage's fallback fit
     return time.perf_counter() - start

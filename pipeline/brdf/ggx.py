@@ -377,7 +377,7 @@ def _fit_one(proj, gram, aa, ab, bb, alpha, beta, metal, rows, pair, c_aa, c_ab,
                 yy[ch] += w[i] * w[j] * gram[c, ch, i, j]
     total[t] = yy[0] + yy[1] + yy[2]
     # the projections ``y`` of the roughness rows the search reads only: the coarse rows, then
-    # the few around the coarse optimum (20 of 49: the projections were half of each texel's work)
+    # the few around the coarse optimum (at most 20 of the 49 rows)
     for ir in range(nr):
         have[ir] = False
     for row in range(rows.shape[0]):

@@ -193,8 +193,21 @@ def _unique_rows(columns):
     code = columns[0] - low[0]
     for column, lo, size in zip(columns[1:], low[1:], span[1:]):
         code = code * size + (column - lo)
-    codes, inverse = np.unique(code, return_inverse=True)
-    return codes // int(np.prod(np.array(span[1:], np.int64))) + low[0], inverse.ravel()
+    codes, inverse = _unique_of_runs(code)
+    return codes // int(np.prod(np.array(span[1:], np.int64))) + low[0], inverse
+
+
+def _unique_of_runs(code):
+    """``np.unique(code, return_inverse=True)`` of ``code (n,)`` int64, ``(unique (m,), inverse
+    (n,))``, with the sort on its runs of equal values only. Lumitexels come in texel order, so
+    neighbours along a chart's rows share a voxel: the 2048² object's 7.5 M codes are 0.25-1.1 M
+    runs, and sorting those instead of every code took the voxels of its four pooling levels
+    from 2.4 s to 0.2 s (the same arrays)."""
+    if len(code) == 0:
+        return np.zeros(0, code.dtype), np.zeros(0, np.int64)
+    start = np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]]))
+    unique, run_inverse = np.unique(code[start], return_inverse=True)
+    return unique, np.repeat(run_inverse.ravel(), np.diff(np.append(start, len(code))))
 
 
 def gaussian_voxel_matrix(centre, voxel_group, sigma: float) -> sparse.csr_matrix:

@@ -268,3 +268,13 @@ def test_sum_matrix_adds_each_lumitexel_into_its_voxel():
     values = np.arange(10.0).reshape(5, 2)
     np.testing.assert_array_equal(sp._sum_matrix(index, 4) @ values,
                                   [[2, 3], [6, 7], [0 + 4 + 8, 1 + 5 + 9], [0, 0]])
+
+
+@pytest.mark.parametrize("n, spread", [(0, 1), (1, 1), (1000, 3), (5000, 10 ** 12)])
+def test_unique_of_runs_is_numpys_unique_with_its_inverse(n, spread):
+    rng = np.random.default_rng(n)
+    code = np.repeat(rng.integers(-spread, spread, max(n // 4, 1)), rng.integers(1, 8, max(n // 4, 1)))[:n]
+    unique, inverse = sp._unique_of_runs(code.astype(np.int64))
+    expected, expected_inverse = np.unique(code, return_inverse=True)
+    assert np.array_equal(unique, expected) and np.array_equal(inverse, expected_inverse.ravel())
+    assert np.array_equal(unique[inverse], code)

@@ -197,6 +197,11 @@ class MaterialFitConfig:
     boundary costs about as much as this many typical lumitexels' misfit."""
     label_rounds: PositiveInt = 4
     """Most graph-cut / refit alternations of the coherent labels."""
+    grow_label_lobes: bool = True
+    """Coherent labels: a label left lobe-free by the cut (whose lobes could not be evidenced
+    sample by sample) is refitted with a broad lobe too, kept where that lobe peaks below the
+    diffuse term and fits the label's samples better by ``lobe_margin``: a matte paint's broad
+    sheen is seen a little in many samples."""
     conserve_energy: bool = False
     """Scale basis BRDFs and texel weights so that no directional albedo exceeds 1
     (:mod:`plausibility`). Off by default: why, in docs/stages.md."""
@@ -696,7 +701,76 @@ def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cf
     refined = ft.refit_labels(offsets, u, v, r, label_params, labels, lobes, cfg.refit_size, cfg.final_evals,
                               seed=cfg.seed + 301, intensity_weight=cfg.intensity_weight,
                               revive_dead_lobes=cfg.revive_dead_lobes)  # the final refit, as for the clusters
+    if cfg.grow_label_lobes:
+        refined = _grown_lobes(refined, labels, (offsets, u, v, r), lobes, cfg)
     return refined, labels.astype(np.int32), figures
+
+
+def _lobe_free(params) -> np.ndarray:
+    """(C,) bool: which BRDFs ``(C, 3, P)`` have every lobe switched off (``Cxy = Cz = 0``,
+    :func:`lafortune.without_lobes`)."""
+    p = np.asarray(params)
+    return np.all(p[..., 1::3] == 0.0, axis=(-2, -1)) & np.all(p[..., 2::3] == 0.0, axis=(-2, -1))
+
+
+def _grown_lobes(params, labels, samples, lobes: int, cfg: MaterialFitConfig):
+    """The lobe-free labels' BRDFs ``(C, 3, P)`` refitted with a broad lobe (starts:
+    :func:`_sheen_starts`), each kept where that lobe peaks below the diffuse term and fits the
+    label's samples better by ``lobe_margin`` (the rule a second lobe follows); a float64 copy.
+
+    During the cut a label's lobes are switched off when they peak below its diffuse term
+    (:func:`labels.without_unseen_lobes`: no single sample can evidence such a lobe), so a
+    matte paint's broad sheen never survives the rounds, and its label was relit without it.
+    A label's final BRDF is a fit of all its samples, where a broad lobe seen a little in many
+    of them is evidenced: the gourd's red matte label takes a lobe of exponent 5.4 peaking at
+    0.017 in red against a diffuse of 0.158 (the truth: 3.8, 0.015 against 0.16). A grown lobe
+    peaking above the diffuse is not kept: such a lobe is the cut's to evidence. (Keeping any lobe that
+    lowered the label's held-out error instead, from these starts or the data-driven ones, gave
+    ``merl_gourd``'s lobe-free labels per-channel lobes of exponent 2 000 - 10 000 and held-out
+    renders 1.9-2.1x brighter than their photographs: relighting 1.221 -> 1.27-1.42.)
+
+    Parameters
+    ----------
+    params : (C, 3, P) label BRDFs; labels : (L,) int; samples : ``(offsets, u, v, r)``.
+    """
+    out = np.array(params, dtype=np.float64)
+    offsets, u, v = samples[:3]
+    for k in np.flatnonzero(_lobe_free(out)):  # a handful of labels
+        members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 301 + int(k),
+                                       candidates=np.flatnonzero(labels == k))
+        if len(members) == 0:
+            continue
+        grown = ft.fit_brdf(*samples, members, lobes, init=_sheen_starts(out[k]),
+                            intensity_weight=cfg.intensity_weight, maxeval=cfg.final_evals)
+        diffuse, peak = pl.lobe_peaks(grown.params)
+        if peak < diffuse and grown.error < (1.0 - cfg.lobe_margin) * _error_of(out[k], samples, members, cfg):
+            out[k] = grown.params
+    return out
+
+
+def _error_of(params, samples, sel, cfg: MaterialFitConfig) -> float:
+    """Mean weighted error (seed eq. 1) per sample of one BRDF ``(3, P)`` on the samples of
+    the lumitexels ``sel``."""
+    sse, _, count = ft.combo_objective(np.asarray(params)[None], np.ones((len(sel), 1)), *samples, sel,
+                                       cfg.intensity_weight, want_grad=False)
+    return sse / max(count, 1)
+
+
+#: Exponents of the broad lobes a lobe-free label's refit starts from (:func:`_sheen_starts`).
+SHEEN_START_EXPONENTS = (3.0, 10.0)
+
+
+def _sheen_starts(params) -> list:
+    """Starts ``(3, P)`` for a lobe-free BRDF ``params (3, P)``: its first lobe at the mirror
+    direction with each exponent of :data:`SHEEN_START_EXPONENTS`, peaking at half its diffuse
+    term in every channel (the other lobes stay off)."""
+    starts = []
+    for exponent in SHEEN_START_EXPONENTS:
+        p = np.array(params, dtype=np.float64)
+        base = np.clip((0.5 * np.maximum(p[:, 0], 1e-6)) ** (1.0 / exponent), 0.05, lf.C_MAX)
+        p[:, 1], p[:, 2], p[:, 3] = -base, base, exponent
+        starts.append(ft.make_feasible(p))
+    return starts
 
 
 def _checked_labels(params, cluster, position, split, lobes, cfg: MaterialFitConfig, progress):

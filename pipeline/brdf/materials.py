@@ -706,13 +706,6 @@ def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cf
     return refined, labels.astype(np.int32), figures
 
 
-def _lobe_free(params) -> np.ndarray:
-    """(C,) bool: which BRDFs ``(C, 3, P)`` have every lobe switched off (``Cxy = Cz = 0``,
-    :func:`lafortune.without_lobes`)."""
-    p = np.asarray(params)
-    return np.all(p[..., 1::3] == 0.0, axis=(-2, -1)) & np.all(p[..., 2::3] == 0.0, axis=(-2, -1))
-
-
 def _grown_lobes(params, labels, samples, lobes: int, cfg: MaterialFitConfig):
     """The lobe-free labels' BRDFs ``(C, 3, P)`` refitted with a broad lobe (starts:
     :func:`_sheen_starts`), each kept where that lobe peaks below the diffuse term and fits the
@@ -735,7 +728,7 @@ def _grown_lobes(params, labels, samples, lobes: int, cfg: MaterialFitConfig):
     """
     out = np.array(params, dtype=np.float64)
     offsets, u, v = samples[:3]
-    for k in np.flatnonzero(_lobe_free(out)):  # a handful of labels
+    for k in np.flatnonzero(pl.lobe_peaks(out)[1] == 0):  # the lobe-free labels (a handful)
         members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 301 + int(k),
                                        candidates=np.flatnonzero(labels == k))
         if len(members) == 0:
@@ -764,12 +757,12 @@ def _sheen_starts(params) -> list:
     """Starts ``(3, P)`` for a lobe-free BRDF ``params (3, P)``: its first lobe at the mirror
     direction with each exponent of :data:`SHEEN_START_EXPONENTS`, peaking at half its diffuse
     term in every channel (the other lobes stay off)."""
+    rho_d, cxy, cz, n = (np.array(a, dtype=np.float64) for a in lf.split_params(params))
     starts = []
     for exponent in SHEEN_START_EXPONENTS:
-        p = np.array(params, dtype=np.float64)
-        base = np.clip((0.5 * np.maximum(p[:, 0], 1e-6)) ** (1.0 / exponent), 0.05, lf.C_MAX)
-        p[:, 1], p[:, 2], p[:, 3] = -base, base, exponent
-        starts.append(ft.make_feasible(p))
+        base = np.clip((0.5 * np.maximum(rho_d, 1e-6)) ** (1.0 / exponent), 0.05, lf.C_MAX)
+        cxy[0], cz[0], n[0] = -base, base, exponent
+        starts.append(ft.make_feasible(lf.join_params(rho_d, cxy, cz, n)))
     return starts
 
 

@@ -336,6 +336,7 @@ def test_a_label_of_a_real_material_stays_even_where_its_texels_saw_highlights()
 @pytest.mark.parametrize("sheen, grows", [((-0.3, 0.3, 3.0), True), ((0.0, 0.0, 1.0), False)])
 def test_a_lobe_free_label_grows_the_broad_sheen_its_samples_show_and_a_lambertian_one_stays_lobe_free(sheen, grows):
     from pipeline.brdf import lafortune as lf
+    from pipeline.brdf import plausibility as pl
 
     # a red matte paint: its broad sheen peaks at a sixth of its diffuse term (0.027 against 0.16)
     truth = np.array([[0.16, *sheen], [0.022, *sheen], [0.016, *sheen]])
@@ -343,7 +344,7 @@ def test_a_lobe_free_label_grows_the_broad_sheen_its_samples_show_and_a_lamberti
     labels = np.zeros(len(d.offsets) - 1, np.int32)
     start = lf.without_lobes(truth)[None]  # the cut's lobe-free label
     grown = mt._grown_lobes(start, labels, (d.offsets, d.u, d.v, d.r), 1, mt.MaterialFitConfig(refit_size=3000))
-    assert bool(mt._lobe_free(grown)[0]) is not grows
+    assert bool(pl.lobe_peaks(grown)[1][0] == 0) is not grows
     if grows:  # the sheen's peak is recovered to within a quarter
         peak = lambda p: np.exp(p[0, 3] * np.log(max(abs(p[0, 1]), p[0, 2])))
         assert abs(peak(grown[0]) / peak(truth) - 1.0) < 0.25

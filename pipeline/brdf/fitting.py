@@ -253,6 +253,61 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
 
 
 @njit(cache=True, fastmath=False)
+def _best_brdf_one(params, lum, offsets, u, v, r, mat, first):
+    """:func:`_best_brdf_kernel` for lumitexel ``lum``, BRDFs tried from ``first`` on;
+    returns (BRDF, float32 mean error)."""
+    nk = params.shape[0]
+    a, b = offsets[lum], offsets[lum + 1]
+    best, best_k = np.float32(np.inf), 0
+    if b <= a:
+        return 0, np.float32(0.0)
+    for j in range(nk):
+        k = (first + j) % nk
+        e = 0.0
+        beaten = False
+        for s in range(a, b):
+            dxy, dz = lf.direction_terms(u, v, s)
+            d0 = lf.brdf_value(params[k], 0, dxy, dz) * u[s, 2] - r[s, 0]
+            d1 = lf.brdf_value(params[k], 1, dxy, dz) * u[s, 2] - r[s, 1]
+            d2 = lf.brdf_value(params[k], 2, dxy, dz) * u[s, 2] - r[s, 2]
+            if _censored(r, s):
+                d0, d1, d2 = min(d0, 0.0), min(d1, 0.0), min(d2, 0.0)
+            e += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
+                  + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
+                  + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
+            if np.float32(e / (b - a)) > best:  # the sum only grows: k cannot win
+                beaten = True
+                break
+        if beaten:
+            continue
+        mean = np.float32(e / (b - a))
+        if mean < best or (mean == best and k < best_k):
+            best, best_k = mean, k
+    return best_k, best
+
+
+@njit(parallel=prange_only(), cache=True, fastmath=False)
+def _best_brdf_kernel(params, sel, offsets, u, v, r, mat, out_k, out_e):
+    """out_k[li], out_e[li]: the argmin over BRDFs (the first of equal values) and the min of
+    :func:`_lumitexel_error_kernel`'s row ``li``, bit for bit, without its whole row.
+
+    Every sample's ``Delta^T M Delta`` is >= 0 (M positive definite, checked by the caller), so
+    a BRDF's running sum that already exceeds the best mean so far cannot win, and its other
+    samples are skipped. Each block tries its previous lumitexel's winner first (neighbours in
+    texel order mostly share a material), which makes most rivals lose within a sample or two;
+    the order changes no result (ties go to the lower index)."""
+    n_sel = sel.shape[0]
+    nb = min(_WORK_BLOCKS, max(n_sel, 1))
+    for blk in prange(nb):
+        previous = 0
+        for li in range(blk * n_sel // nb, (blk + 1) * n_sel // nb):
+            k, e = _best_brdf_one(params, sel[li], offsets, u, v, r, mat, previous)
+            out_k[li], out_e[li] = k, e
+            if offsets[sel[li] + 1] > offsets[sel[li]]:
+                previous = k
+
+
+@njit(cache=True, fastmath=False)
 def _width_terms_one(params, scaled, exponents, negligible, sel, offsets, u, v, r, mat, factor_lo, factor_hi, li,
                      out, probed, bb, gg, fixed, q):
     """:func:`_width_terms_kernel` for the one lumitexel ``sel[li]``; ``bb, gg, fixed (W,)`` and
@@ -595,6 +650,37 @@ def lumitexel_errors(params, offsets, u, v, r, sel=None, intensity_weight=DEFAUL
     errors : (n_sel, C) float32 (0 for lumitexels without samples)
     """
     return _per_lumitexel(_lumitexel_error_kernel, params, offsets, u, v, r, sel, intensity_weight, chunk)
+
+
+def best_brdfs(params, offsets, u, v, r, sel=None, intensity_weight=DEFAULT_INTENSITY_WEIGHT,
+               chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+    """The BRDF that fits each selected lumitexel best (seed eq. 5) and its error: exactly
+    ``argmin`` and ``min`` over axis 1 of :func:`lumitexel_errors`, at a fraction of its work
+    (a BRDF stops at the sample where its running error passes the best one's).
+
+    Parameters
+    ----------
+    params : (C, 3, P) or (3, P); sel : (n_sel,) int64 or None (all lumitexels)
+
+    Returns
+    -------
+    best : (n_sel,) int32, the first of equal errors (0 for lumitexels without samples);
+    error : (n_sel,) float32, its mean weighted error (0 without samples)
+    """
+    mat = error_matrix(intensity_weight)
+    if not np.linalg.eigvalsh(mat).min() > 1e-6 * np.abs(mat).max():  # a term could round below 0
+        errors = lumitexel_errors(params, offsets, u, v, r, sel, intensity_weight, chunk)
+        return np.argmin(errors, axis=1).astype(np.int32), errors.min(axis=1, initial=np.inf)
+    sel = _sel(offsets, sel)
+    u, v, r = _arrays(u, v, r)
+    p = np.ascontiguousarray(params, dtype=np.float64)
+    if p.ndim == 2:
+        p = p[None]
+    best, error = np.zeros(len(sel), np.int32), np.zeros(len(sel), np.float32)
+    with threads_for(sample_count(offsets, sel) * p.shape[0]):
+        for piece in sample_passes(offsets, sel, u, v, r, size=chunk):
+            _best_brdf_kernel(p, sel[piece], offsets, u, v, r, mat, best[piece], error[piece])
+    return best, error
 
 
 def own_errors(params, assignment, offsets, u, v, r, intensity_weight=DEFAULT_INTENSITY_WEIGHT) -> np.ndarray:

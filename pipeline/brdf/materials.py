@@ -341,9 +341,18 @@ def nearest_measured(position, counts):
     measured = np.flatnonzero(counts > 0)
     if len(empty) == 0 or len(measured) == 0:
         return empty[:0], empty[:0]
-    _, nearest = cKDTree(np.asarray(position, dtype=np.float64)[measured]).query(
-        np.asarray(position, dtype=np.float64)[empty])
-    return empty, measured[nearest]
+    position = np.asarray(position)
+    # an unbalanced, uncompacted tree (built in 1.2 s instead of 3.0 on the 2048² object's 7.5 M
+    # lumitexels); of two equally near ones the lower index, so the answer is not the tree's
+    # (every shared capture has such a tie)
+    tree = cKDTree(np.asarray(position[measured], dtype=np.float64), balanced_tree=False, compact_nodes=False)
+    k = min(2, len(measured))
+    distance, nearest = (a.reshape(len(empty), k) for a in tree.query(np.asarray(position[empty], dtype=np.float64),
+                                                                       k=k, workers=-1))
+    if k == 2:
+        tie = distance[:, 1] == distance[:, 0]
+        nearest[tie, 0] = nearest[tie].min(axis=1)
+    return empty, measured[nearest[:, 0]]
 
 
 def _shots_of(offsets, sample_shot, rows) -> np.ndarray:
@@ -365,8 +374,7 @@ def _release_mapped(*arrays):
 
 
 def _assign_all(params, offsets, u, v, r, counts, texel, cfg, fill=None):
-    err = ft.lumitexel_errors(params, offsets, u, v, r, None, cfg.intensity_weight)
-    cluster = np.argmin(err, axis=1).astype(np.int32)
+    cluster, _ = ft.best_brdfs(params, offsets, u, v, r, None, cfg.intensity_weight)
     if fill is not None and len(fill[0]):
         cluster[fill[0]] = cluster[fill[1]]
         return cluster
@@ -637,7 +645,7 @@ def _refit_clusters(params, offsets, u, v, r, counts, texel, cfg: MaterialFitCon
 def _assigned_sse_total(params, offsets, u, v, r, intensity_weight) -> float:
     """Summed seed eq. 1 error of every lumitexel's samples under the BRDF that fits them best."""
     counts = np.diff(offsets).astype(np.float64)
-    return float((ft.lumitexel_errors(params, offsets, u, v, r, None, intensity_weight).min(axis=1) * counts).sum())
+    return float((ft.best_brdfs(params, offsets, u, v, r, None, intensity_weight)[1] * counts).sum())
 
 
 #: Above this many lumitexels, coherent labels are first tried on a random thinned copy of
@@ -791,7 +799,7 @@ def _checked_labels(params, cluster, position, split, lobes, cfg: MaterialFitCon
     # held-out highlights (measured on twins: it then "predicts" them 5x better than labels
     # of purity 0.99 do)
     kept_counts = np.diff(data[0])
-    assigned = np.argmin(ft.lumitexel_errors(params, *data, intensity_weight=cfg.intensity_weight), axis=1)
+    assigned, _ = ft.best_brdfs(params, *data, intensity_weight=cfg.intensity_weight)
     assigned = np.where(kept_counts > 0, assigned, cluster)
     before, after = heldout_sse(params, assigned), heldout_sse(label_params, labels)
     return label_params, labels, 1.0 - after / before if before > 0 else 0.0, found - len(label_params)

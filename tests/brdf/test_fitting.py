@@ -240,6 +240,22 @@ def test_own_errors_are_the_lumitexel_errors_of_the_assigned_brdf():
     assert own.dtype == np.float32 and (own > 0).any()
 
 
+def test_best_brdfs_are_the_argmin_and_min_of_the_lumitexel_errors():
+    d = sy.make_lumitexels(3, width=24, height=24, samples=(3, 9), empty_fraction=0.1, seed=4)
+    params = np.concatenate([d.material_params, d.material_params[1:2]])  # 3 and 1 tie exactly
+    censored = np.random.default_rng(1).random(len(d.u)) < 0.05
+    r = ft.with_censored(d.r, censored)
+    every = ft.lumitexel_errors(params, d.offsets, d.u, d.v, r)
+    best, error = ft.best_brdfs(params, d.offsets, d.u, d.v, r)
+    np.testing.assert_array_equal(best, np.argmin(every, axis=1))  # the tie goes to 1, never 3
+    np.testing.assert_array_equal(error, every.min(axis=1))
+    assert best.dtype == np.int32 and set(np.unique(best)) == {0, 1, 2} and (error > 0).any()
+    sel = np.arange(5, len(d.texel), 7)
+    sub_best, sub_error = ft.best_brdfs(params, d.offsets, d.u, d.v, r, sel)
+    np.testing.assert_array_equal(sub_best, best[sel])
+    np.testing.assert_array_equal(sub_error, error[sel])
+
+
 def test_released_pages_of_a_mapped_array_read_back_the_same(tmp_path):
     data = np.random.default_rng(0).random((50000, 3)).astype(np.float32)
     np.save(tmp_path / "r.npy", data)

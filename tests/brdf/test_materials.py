@@ -348,3 +348,14 @@ def test_a_lobe_free_label_grows_the_broad_sheen_its_samples_show_and_a_lamberti
     if grows:  # the sheen's peak is recovered to within a quarter
         peak = lambda p: np.exp(p[0, 3] * np.log(max(abs(p[0, 1]), p[0, 2])))
         assert abs(peak(grown[0]) / peak(truth) - 1.0) < 0.25
+
+
+def test_nearest_measured_takes_the_nearest_and_the_lower_of_two_equally_near():
+    position = np.array([[0.0, 0, 0], [1.0, 0, 0], [-1.0, 0, 0], [0.2, 0, 0], [5.0, 0, 0], [3.0, 0, 0]])
+    counts = np.array([0, 4, 3, 0, 2, 0])  # 0 sits between 1 and 2; 3 nearest 1; 5 between 1 and 4
+    empty, source = mt.nearest_measured(position, counts)
+    np.testing.assert_array_equal(empty, [0, 3, 5])
+    np.testing.assert_array_equal(source, [1, 1, 1])
+    flipped = position.copy()
+    flipped[[1, 2]] = flipped[[2, 1]]  # the same tie with the indices swapped: still the lower
+    np.testing.assert_array_equal(mt.nearest_measured(flipped, counts)[1], [1, 2, 2])

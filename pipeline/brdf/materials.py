@@ -659,9 +659,12 @@ LABELS_SCREENED_ABOVE = 1 << 20
 #: Lumitexels of that thinned copy: the held-out gain is a mean over its texels, and the copy
 #: is the size of the objects the whole-object run is judged on (the shared captures: 34 k to
 #: 558 k lumitexels). On the 24 x 2048^2 object the gain was -17.9 % on 2^20 texels, -6.8 % on
-#: 2^19 (-5.1 % once labels of highlight texels are dropped) and -7.4 % on the whole object; the
-#: screen's cost (the copy's graph cut on every texel, its data terms) about halves.
-LABELS_SCREEN_SIZE = 1 << 19
+#: 2^19 (-5.1 % once labels of highlight texels are dropped) and -7.4 % on the whole object.
+#: From 2^19 to 2^18 the verdict held on every object it was measured on (the same screen run on
+#: a copy of that size; the margin is 2 %): the 2048^2 object -5.1 -> -5.7 %, the 1024^2 one
+#: -9.0 -> -5.9 %, and, thinned from their whole-object runs, gourd +99.4 -> +99.6 %,
+#: merl_gourd +85.4 -> +74.1 %, the blob -48.4 -> -41.1 %; the screen took 26 -> 12 s at 2048^2.
+LABELS_SCREEN_SIZE = 1 << 18
 
 
 def _coherent(params, cluster, offsets, u, v, r, position, shot_split, lobes, cfg: MaterialFitConfig, progress):

@@ -47,9 +47,11 @@ The numeric core only (no USD); shapes follow :mod:`projection`.
 from __future__ import annotations
 
 import hashlib
+import math
 
 import numpy as np
 import scipy.sparse as sparse
+import numba
 from numba import njit, prange
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -223,47 +225,71 @@ def gaussian_voxel_matrix(centre, voxel_group, sigma: float) -> sparse.csr_matri
     filled and sorted by :func:`_fill_symmetric_rows`, the same bits again, 5.9 -> 2.8 s on the
     2048² object's finest level.)
     """
-    firsts, seconds, weights = [], [], []
+    centre = np.ascontiguousarray(centre, dtype=np.float64)
+    firsts, seconds = [], []
     for g in np.unique(voxel_group):
         idx = np.flatnonzero(voxel_group == g)
         pairs = cKDTree(centre[idx]).query_pairs(3.0 * sigma, output_type="ndarray")
-        i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
-        firsts.append(i)
-        seconds.append(j)
-        weights.append(np.exp(-0.5 * (np.sqrt(((centre[i] - centre[j]) ** 2).sum(axis=1)) / sigma) ** 2))
+        firsts.append(idx[pairs[:, 0]])
+        seconds.append(idx[pairs[:, 1]])
     n = len(centre)
-    i, j, weight = (np.concatenate(x) if x else np.zeros(0, np.int64) for x in (firsts, seconds, weights))
+    i, j = (np.concatenate(x) if x else np.zeros(0, np.int64) for x in (firsts, seconds))
+    del firsts, seconds
+    weight = np.empty(len(i))
+    _gaussian_exponents(centre, i, j, float(sigma), weight)
+    np.exp(weight, out=weight)  # numpy's exp, as before (numba's libm exp differs in the last bit)
     indptr = np.zeros(n + 1, np.int64)
     indptr[1:] = np.cumsum(np.bincount(i, minlength=n) + np.bincount(j, minlength=n) + 1)
     index = np.int32 if n < 2 ** 31 and indptr[-1] < 2 ** 31 else np.int64
     indices = np.empty(indptr[-1], index)
     data = np.empty(indptr[-1])
-    _fill_symmetric_rows(indptr, i, j, weight.astype(np.float64), 2.0, indices, data)
+    _fill_symmetric_rows(indptr, i, j, weight, 2.0, indices, data, numba.get_num_threads())
     return sparse.csr_matrix((data, indices, indptr.astype(index)), shape=(n, n))
 
 
 @njit(parallel=prange_only(), cache=True)
-def _fill_symmetric_rows(indptr, first, second, weight, diagonal, indices, data):
+def _gaussian_exponents(centre, first, second, sigma, out):
+    """``out[p] = -0.5 (|centre[first[p]] - centre[second[p]]| / sigma)^2``, each operation as
+    numpy evaluates the same expression on the gathered rows (the same bits), without the
+    gathered ``(n, 3)`` copies."""
+    for p in prange(first.shape[0]):
+        a, b = first[p], second[p]
+        squared = 0.0
+        for k in range(3):
+            d = centre[a, k] - centre[b, k]
+            squared += d * d
+        ratio = math.sqrt(squared) / sigma
+        out[p] = -0.5 * (ratio * ratio)
+
+
+@njit(parallel=prange_only(), cache=True)
+def _fill_symmetric_rows(indptr, first, second, weight, diagonal, indices, data, parts):
     """CSR rows of the symmetric matrix with ``weight`` at (first, second) and (second, first)
     and ``diagonal`` on the diagonal, each row's columns sorted (the entries are unique).
 
     Written by hand: assembling it from coordinates (scipy's conversion, or one argsort of every
     entry) took 3.9-5.9 s for the 23 M entries of the 2048² object's finest level, most of it in
-    sorting and in the coordinate arrays' own memory; a row's sort here is of ~200 columns."""
+    sorting and in the coordinate arrays' own memory; a row's sort here is of ~200 columns. The
+    rows are filled in ``parts`` ranges at once, each range's entries in pair order: the same
+    arrays for any ``parts``."""
     n = indptr.shape[0] - 1
     fill = indptr[:-1].copy()
-    for row in range(n):
-        indices[fill[row]] = row
-        data[fill[row]] = diagonal
-        fill[row] += 1
-    for p in range(first.shape[0]):
-        a, b = first[p], second[p]
-        indices[fill[a]] = b
-        data[fill[a]] = weight[p]
-        fill[a] += 1
-        indices[fill[b]] = a
-        data[fill[b]] = weight[p]
-        fill[b] += 1
+    for part in prange(parts):  # row ranges in parallel: each reads every pair, writes its rows
+        lo, hi = part * n // parts, (part + 1) * n // parts
+        for row in range(lo, hi):
+            indices[fill[row]] = row
+            data[fill[row]] = diagonal
+            fill[row] += 1
+        for p in range(first.shape[0]):
+            a, b = first[p], second[p]
+            if lo <= a < hi:
+                indices[fill[a]] = b
+                data[fill[a]] = weight[p]
+                fill[a] += 1
+            if lo <= b < hi:
+                indices[fill[b]] = a
+                data[fill[b]] = weight[p]
+                fill[b] += 1
     for row in prange(n):
         lo, hi = indptr[row], indptr[row + 1]
         order = np.argsort(indices[lo:hi])
@@ -321,7 +347,6 @@ class SurfacePyramid:
         self.n_clusters = int(self.cluster.max()) + 1 if n_lum else 0
         # lumitexel -> cluster / voxel sums are index arrays; their sparse matrices are built
         # where used (:func:`_sum_matrix`, 120 MB each for 7.5 M lumitexels), for a chunk's range only
-        membership = sparse.csr_matrix((np.ones(n_lum), (np.arange(n_lum), self.cluster)), shape=(n_lum, self.n_clusters))
         self.levels = []  # (voxel of each lumitexel, blur, voxel cluster, link from the level before)
         before = None  # (centre, voxel_group, voxel) of the level before; None: the whole cluster
         for scale in levels:
@@ -334,13 +359,12 @@ class SurfacePyramid:
             # the first level starts from its lumitexels' cluster solves (see :meth:`targets`)
             link = None if before is None else interpolation_matrix(*before[:2], centre, voxel_group, before[2])
             # a cluster standing for each voxel (for its basis size: a group's clusters share bases)
-            voxel_cluster = np.asarray((aggregate @ membership).argmax(axis=1)).ravel()
+            voxel_cluster = _most_frequent(voxel_of, self.cluster, len(centre), self.n_clusters)
             if link is None:  # the first level's Gaussian-weighted lumitexel counts
                 self.first_count = np.maximum(blur @ np.asarray(aggregate.sum(axis=1)).ravel(), 1e-12)
             del aggregate
             self.levels.append((voxel_of, blur, voxel_cluster, link))  # blur @ aggregate is much denser
             before = (centre, voxel_group, voxel)
-        del membership
         # the finest level -> lumitexel interpolation (k per lumitexel: ~1 GB for 7.5 M of them) is
         # built for the lumitexels asked for (:meth:`at`), the last rows' kept for the next call
         self.finest = before
@@ -421,6 +445,16 @@ class SurfacePyramid:
                 prior = link @ weights
             weights = _solve_pooled(level_pooled, prior, voxel_cluster, nbasis, ridge, fixed_peak)
         return weights
+
+
+def _most_frequent(index, value, n_index: int, n_values: int) -> np.ndarray:
+    """``(n_index,)`` int64: for each ``index`` (voxel), the ``value`` (cluster) most of its
+    entries have, the lowest of equally frequent ones (0 where it has none); ``index, value (n,)``.
+    (A table of counts: the sparse lumitexel-by-cluster product it replaces took ~1 s of the
+    2048² object's pyramid.)"""
+    counts = np.bincount(np.asarray(index, np.int64) * n_values + np.asarray(value, np.int64),
+                         minlength=n_index * n_values)
+    return np.argmax(counts.reshape(n_index, n_values), axis=1)
 
 
 def _sum_matrix(index, n_out: int) -> sparse.csc_matrix:

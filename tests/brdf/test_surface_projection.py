@@ -278,3 +278,9 @@ def test_unique_of_runs_is_numpys_unique_with_its_inverse(n, spread):
     expected, expected_inverse = np.unique(code, return_inverse=True)
     assert np.array_equal(unique, expected) and np.array_equal(inverse, expected_inverse.ravel())
     assert np.array_equal(unique[inverse], code)
+
+
+def test_most_frequent_value_per_index_takes_the_lowest_of_equally_frequent():
+    index = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2, 1])
+    value = np.array([2, 2, 1, 0, 3, 1, 0, 0, 1, 3])  # 2: values 0 and 1 twice each
+    np.testing.assert_array_equal(sp._most_frequent(index, value, 4, 4), [2, 3, 0, 0])

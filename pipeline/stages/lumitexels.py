@@ -33,7 +33,7 @@ import math
 import multiprocessing
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -522,7 +522,10 @@ class _RowReader:
     def read(self, lo: int, hi: int) -> np.ndarray:
         """Rows ``lo:hi`` as an array ``(hi - lo, columns)``."""
         self._file.seek(self._data + lo * self.columns * self.dtype.itemsize)
-        return np.fromfile(self._file, dtype=self.dtype, count=(hi - lo) * self.columns).reshape(hi - lo, self.columns)
+        rows = np.empty((hi - lo, self.columns), dtype=self.dtype)
+        if self._file.readinto(memoryview(rows).cast("B")) != rows.nbytes:  # the GIL released while it reads
+            raise EOFError(f"{self._file.name}: rows {lo}:{hi} beyond the end of the file")
+        return rows
 
     def close(self) -> None:
         self._file.close()
@@ -543,7 +546,7 @@ def _claim_rows(lumitexel, offsets, filled):
     return rows
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _scatter_rows(rows, values, out):
     """``out[rows[j]] = values[j]``: ``rows`` (m,) int64, ``values`` (m, c), ``out`` (k, c).
 
@@ -596,6 +599,9 @@ def assemble_samples(folder: Path, spill: Path, count: int, shot_files: list, sh
             "descr": np.lib.format.dtype_to_descr(np.dtype(dtypes[name])), "fortran_order": False, "shape": shape})
     readers = [{name: _RowReader(files[name]) for name in ("u", "v", "r", "censored")} for files in shot_files]
     cursor = np.zeros(len(shot_files), dtype=np.int64)
+    # one column per task, in threads (the reads, scatters and writes release the GIL): each
+    # file is still written block after block, so the table is the same bytes
+    pool = ThreadPoolExecutor(max_workers=max(1, min(len(columns), os.cpu_count() or 1)))
     try:
         # Block by block of lumitexels (~SAMPLE_BLOCK samples): every shot contributes one
         # contiguous run of its (sorted) rows, scattered into in-cache buffers that are then
@@ -606,22 +612,28 @@ def assemble_samples(folder: Path, spill: Path, count: int, shot_files: list, sh
             stop = min(max(stop, start + 1), count)
             base, rows = int(offsets[start]), int(offsets[stop] - offsets[start])
             local = offsets[start:stop + 1] - base
-            buffers = {name: np.empty((rows, columns[name]), dtype=dtypes[name]) for name in columns}
             filled = np.zeros(stop - start, dtype=np.int64)
-            for s, (shot_id, reader) in enumerate(zip(shot_ids, readers)):
+            claims = []  # (shot, its rows lo:hi, their rows in the block)
+            for s in range(len(shot_files)):
                 lo = int(cursor[s])
                 hi = lo + int(np.searchsorted(lumitexels[s][lo:], stop))
                 cursor[s] = hi
-                if hi == lo:
-                    continue
-                rows_of = _claim_rows(lumitexels[s][lo:hi] - start, local, filled)
-                for name in ("u", "v", "r", "censored"):
-                    _scatter_rows(rows_of, reader[name].read(lo, hi), buffers[name])
-                buffers["shot"][rows_of] = shot_id
-            for name in columns:
-                outputs[name].write(buffers[name].data)
+                if hi > lo:
+                    claims.append((s, lo, hi, _claim_rows(lumitexels[s][lo:hi] - start, local, filled)))
+
+            def fill(name, rows=rows, claims=claims):
+                block = np.empty((rows, columns[name]), dtype=dtypes[name])
+                for s, lo, hi, rows_of in claims:
+                    if name == "shot":
+                        block[rows_of] = shot_ids[s]
+                    else:
+                        _scatter_rows(rows_of, readers[s][name].read(lo, hi), block)
+                outputs[name].write(block.data)
+
+            list(pool.map(fill, columns))  # every column of this block written before the next
             start = stop
     finally:
+        pool.shutdown()
         for name in columns:
             outputs[name].close()
         for reader in readers:

@@ -254,6 +254,11 @@ def test_best_brdfs_are_the_argmin_and_min_of_the_lumitexel_errors():
     sub_best, sub_error = ft.best_brdfs(params, d.offsets, d.u, d.v, r, sel)
     np.testing.assert_array_equal(sub_best, best[sel])
     np.testing.assert_array_equal(sub_error, error[sel])
+    # no intensity weight: M is singular, a sample's term may round below 0, the whole rows decide
+    flat = ft.lumitexel_errors(params, d.offsets, d.u, d.v, r, intensity_weight=0.0)
+    flat_best, flat_error = ft.best_brdfs(params, d.offsets, d.u, d.v, r, intensity_weight=0.0)
+    np.testing.assert_array_equal(flat_best, np.argmin(flat, axis=1))
+    np.testing.assert_array_equal(flat_error, flat.min(axis=1))
 
 
 def test_released_pages_of_a_mapped_array_read_back_the_same(tmp_path):

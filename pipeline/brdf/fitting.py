@@ -230,6 +230,21 @@ def _combo_kernel(params, t, sel, offsets, u, v, r, mat, want_grad):
     return acc_e.sum(), _sum_blocks(acc_g.reshape((nb, -1))).reshape((m, 3, p)), acc_n.sum()
 
 
+@njit(cache=True, fastmath=False, inline="always")
+def _sample_error(brdf, u, v, r, s, mat):
+    """Seed eq. 1's ``Delta^T M Delta`` of sample ``s`` under one BRDF ``(3, P)`` (censored:
+    one-sided), the term every per-lumitexel error kernel sums."""
+    dxy, dz = lf.direction_terms(u, v, s)
+    d0 = lf.brdf_value(brdf, 0, dxy, dz) * u[s, 2] - r[s, 0]
+    d1 = lf.brdf_value(brdf, 1, dxy, dz) * u[s, 2] - r[s, 1]
+    d2 = lf.brdf_value(brdf, 2, dxy, dz) * u[s, 2] - r[s, 2]
+    if _censored(r, s):
+        d0, d1, d2 = min(d0, 0.0), min(d1, 0.0), min(d2, 0.0)
+    return (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
+            + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
+            + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
+
+
 @njit(parallel=prange_only(), cache=True, fastmath=False)
 def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
     """out[li, k] = mean over the samples of lumitexel sel[li] of Delta^T M Delta for BRDF k."""
@@ -240,15 +255,7 @@ def _lumitexel_error_kernel(params, sel, offsets, u, v, r, mat, out):
         for k in range(nk):
             e = 0.0
             for s in range(a, b):
-                dxy, dz = lf.direction_terms(u, v, s)
-                d0 = lf.brdf_value(params[k], 0, dxy, dz) * u[s, 2] - r[s, 0]
-                d1 = lf.brdf_value(params[k], 1, dxy, dz) * u[s, 2] - r[s, 1]
-                d2 = lf.brdf_value(params[k], 2, dxy, dz) * u[s, 2] - r[s, 2]
-                if _censored(r, s):
-                    d0, d1, d2 = min(d0, 0.0), min(d1, 0.0), min(d2, 0.0)
-                e += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
-                      + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
-                      + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
+                e += _sample_error(params[k], u, v, r, s, mat)
             out[li, k] = e / (b - a) if b > a else 0.0
 
 
@@ -266,15 +273,7 @@ def _best_brdf_one(params, lum, offsets, u, v, r, mat, first):
         e = 0.0
         beaten = False
         for s in range(a, b):
-            dxy, dz = lf.direction_terms(u, v, s)
-            d0 = lf.brdf_value(params[k], 0, dxy, dz) * u[s, 2] - r[s, 0]
-            d1 = lf.brdf_value(params[k], 1, dxy, dz) * u[s, 2] - r[s, 1]
-            d2 = lf.brdf_value(params[k], 2, dxy, dz) * u[s, 2] - r[s, 2]
-            if _censored(r, s):
-                d0, d1, d2 = min(d0, 0.0), min(d1, 0.0), min(d2, 0.0)
-            e += (d0 * (mat[0, 0] * d0 + mat[0, 1] * d1 + mat[0, 2] * d2)
-                  + d1 * (mat[1, 0] * d0 + mat[1, 1] * d1 + mat[1, 2] * d2)
-                  + d2 * (mat[2, 0] * d0 + mat[2, 1] * d1 + mat[2, 2] * d2))
+            e += _sample_error(params[k], u, v, r, s, mat)
             if np.float32(e / (b - a)) > best:  # the sum only grows: k cannot win
                 beaten = True
                 break

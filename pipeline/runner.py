@@ -29,7 +29,10 @@ a data folder whose ``.digest`` does not match its layer is never trusted.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import dataclasses
+import gc
 import hashlib
 import importlib
 import json
@@ -458,6 +461,26 @@ def run_pipeline(folder: ObjectFolder, configs: dict | None = None, force: bool 
     results = []
     for name in stages or available_stages():
         results.append(run_stage(folder, name, configs.get(name), force))
+        release_freed_memory()  # the next stage starts from what this one still holds
         if on_result is not None:
             on_result(results[-1])
     return results
+
+
+def release_freed_memory() -> bool:
+    """Hand the heap memory freed so far back to the system; False where the C library has no
+    ``malloc_trim`` (glibc has it).
+
+    glibc keeps freed blocks in its arenas (one per thread that allocated: numba's, the I/O
+    pools'), so a stage's freed arrays stayed resident into the next stage of ``svbrdf run``:
+    after the 2048² object's fit stage the process held 0.65 GB, 0.27 GB once trimmed, and the
+    asset stage peaks on top of what it inherits (issue 19: a 4 GB bound).
+    """
+    gc.collect()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        trim = libc.malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return False
+    trim(0)
+    return True

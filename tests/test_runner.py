@@ -1,16 +1,19 @@
 """The stage contract: skip when up to date, --force, atomic writes, a killed stage leaves the last state."""
 from __future__ import annotations
 
+import gc
 import json
 import subprocess
 import sys
 import textwrap
 
 import numpy as np
+import pytest
 from pxr import Usd, UsdValidation
 
 from pipeline.cli import main
 from pipeline.geometry.mesh import load_mesh
+from pipeline import runner
 from pipeline.runner import ObjectFolder, config_to_dict
 
 
@@ -160,3 +163,24 @@ def test_numpy_scalars_in_a_config_are_plain_numbers_in_record_and_digest():
     numpy_config = MaterialFitConfig(materials=np.int64(3), tau=np.float32(0.25))
     plain_config = MaterialFitConfig(materials=3, tau=0.25)
     assert json.dumps(config_to_dict(numpy_config)) == json.dumps(config_to_dict(plain_config))
+
+
+def _resident_anonymous_mb() -> float:
+    for line in open("/proc/self/status"):
+        if line.startswith("RssAnon"):
+            return int(line.split()[1]) / 1024
+    pytest.skip("no /proc/self/status RssAnon here")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+def test_release_freed_memory_returns_a_freed_heap_to_the_system():
+    before = _resident_anonymous_mb()
+    blocks = [bytes(2000) + bytes([i % 256]) for i in range(100_000)]  # ~200 MB of malloc'ed blocks
+    held = blocks[::1000]  # a few survivors, as a stage's results are
+    del blocks
+    gc.collect()
+    freed_but_resident = _resident_anonymous_mb()
+    assert runner.release_freed_memory()
+    after = _resident_anonymous_mb()
+    assert after < before + 50, (before, freed_but_resident, after)  # glibc held ~200 MB freed: released
+    assert len(held) == 100

@@ -144,3 +144,19 @@ def small_capture(tmp_path, synthetic) -> Path:
 def write_json(path: Path, data) -> Path:
     path.write_text(json.dumps(data, indent=1))
     return path
+
+
+@pytest.fixture
+def resident_mb():
+    """``resident_mb(field)``: this process's ``/proc/self/status`` figure ``field`` (e.g.
+    ``"RssFile"``, ``"RssAnon"``) in MB; skips the test where there is none (not Linux)."""
+    def read(field: str) -> float:
+        try:
+            lines = open("/proc/self/status").read().splitlines()
+        except OSError:
+            pytest.skip("no /proc/self/status here")
+        for line in lines:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+        pytest.skip(f"no {field} in /proc/self/status")
+    return read

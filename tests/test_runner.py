@@ -165,22 +165,15 @@ def test_numpy_scalars_in_a_config_are_plain_numbers_in_record_and_digest():
     assert json.dumps(config_to_dict(numpy_config)) == json.dumps(config_to_dict(plain_config))
 
 
-def _resident_anonymous_mb() -> float:
-    for line in open("/proc/self/status"):
-        if line.startswith("RssAnon"):
-            return int(line.split()[1]) / 1024
-    pytest.skip("no /proc/self/status RssAnon here")
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
-def test_release_freed_memory_returns_a_freed_heap_to_the_system():
-    before = _resident_anonymous_mb()
+def test_release_freed_memory_returns_a_freed_heap_to_the_system(resident_mb):
+    before = resident_mb("RssAnon")
     blocks = [bytes(2000) + bytes([i % 256]) for i in range(100_000)]  # ~200 MB of malloc'ed blocks
     held = blocks[::1000]  # a few survivors, as a stage's results are
     del blocks
     gc.collect()
-    freed_but_resident = _resident_anonymous_mb()
+    freed_but_resident = resident_mb("RssAnon")
     assert runner.release_freed_memory()
-    after = _resident_anonymous_mb()
+    after = resident_mb("RssAnon")
     assert after < before + 50, (before, freed_but_resident, after)  # glibc held ~200 MB freed: released
     assert len(held) == 100

@@ -275,28 +275,21 @@ def test_released_pages_of_a_mapped_array_read_back_the_same(tmp_path):
     assert (written[0] == 7.0).all()
 
 
-def _resident_file_mb() -> float:
-    for line in open("/proc/self/status"):
-        if line.startswith("RssFile"):
-            return int(line.split()[1]) / 1024
-    pytest.skip("no RssFile in /proc/self/status")
-
-
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="Linux resident-set figures")
-def test_a_pass_over_mapped_samples_leaves_only_what_it_did_not_read_resident(tmp_path):
+def test_a_pass_over_mapped_samples_leaves_only_what_it_did_not_read_resident(tmp_path, resident_mb):
     d = sy.make_lumitexels(2, width=64, height=64, samples=(6, 9), seed=4)
     many = 6_000_000 // len(d.u)  # ~70 MB per array: far above the test process's other file pages
     offsets = np.concatenate([[0], np.cumsum(np.tile(np.diff(d.offsets), many))])
     for name, a in (("u", d.u), ("v", d.v), ("r", d.r)):
         np.save(tmp_path / f"{name}.npy", np.tile(a, (many, 1)))
     u, v, r = (np.load(tmp_path / f"{name}.npy", mmap_mode="r") for name in "uvr")
-    before = _resident_file_mb()
+    before = resident_mb("RssFile")
     half = np.arange((len(offsets) - 1) // 2)
     errors = ft.lumitexel_errors(d.material_params, offsets, u, v, r, half)  # releases what it read
-    assert _resident_file_mb() - before < 10
+    assert resident_mb("RssFile") - before < 10
     float(u[: len(u) // 2].sum())  # reading again maps the pages back in, with the same values
-    assert _resident_file_mb() - before > 20
+    assert resident_mb("RssFile") - before > 20
     np.testing.assert_array_equal(ft.lumitexel_errors(d.material_params, offsets, u, v, r, half[:100]),
                                   errors[:100])
     ft.release_pages(u, (0, len(u) // 2))
-    assert _resident_file_mb() - before < 10
+    assert resident_mb("RssFile") - before < 10

@@ -455,11 +455,19 @@ def fitted_preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, w
 
     height, width = cluster_image.shape
     rows, cols = np.nonzero(surface)
-    fit = ggx.fit_blends(basis_params, cluster_image[rows, cols], weight_image[rows, cols])
     out = {"diffuse": np.zeros((height, width, 3), np.float32), "metallic": np.zeros((height, width), np.float32),
            "roughness": np.ones((height, width), np.float32), "ior": np.full((height, width), 1.5, np.float32),
            "residual": np.zeros((height, width), np.float32)}
-    for key, values in (("diffuse", fit.base), ("metallic", fit.metallic), ("roughness", fit.roughness),
-                        ("ior", fit.ior), ("residual", fit.residual)):
-        out[key][rows, cols] = values
+    # Texels are fitted independently: in chunks, the gathered weights and the fit's float64
+    # scratch stay ~0.1 GB instead of ~1.2 GB at 2048² (the asset stage's peak), same values.
+    for start in range(0, len(rows), PREVIEW_FIT_CHUNK):
+        r, c = rows[start:start + PREVIEW_FIT_CHUNK], cols[start:start + PREVIEW_FIT_CHUNK]
+        fit = ggx.fit_blends(basis_params, cluster_image[r, c], weight_image[r, c])
+        for key, values in (("diffuse", fit.base), ("metallic", fit.metallic), ("roughness", fit.roughness),
+                            ("ior", fit.ior), ("residual", fit.residual)):
+            out[key][r, c] = values
     return out
+
+
+#: Texels per call of the preview's GGX fit (:func:`fitted_preview_values`).
+PREVIEW_FIT_CHUNK = 1 << 20

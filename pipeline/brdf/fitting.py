@@ -523,6 +523,44 @@ def sample_passes(offsets, sel, *arrays, size: int = PASS_CHUNK):
         release_samples(offsets, sel[piece], *arrays)
 
 
+def gather_samples(offsets, u, v, r, rows, chunk: int | None = None):
+    """The samples of lumitexels ``rows`` (sorted) as arrays of their own: (offsets, u, v, r).
+
+    Gathered one :func:`sample_passes` slice at a time, whose mapped sample pages are
+    released after it: a thinned copy's rows are spread over the whole object, so one gather
+    made every mapped sample page resident at once (+2.1 GB at 2048², the fit stage's peak).
+    ``chunk``: lumitexels per slice (default :data:`PASS_CHUNK`).
+    """
+    counts = offsets[rows + 1] - offsets[rows]
+    sub_offsets = _offsets(np.concatenate([[0], np.cumsum(counts)]))
+    dtype = u.dtype if u.dtype in (np.float32, np.float64) else np.float32
+    copies = [np.empty((int(sub_offsets[-1]),) + a.shape[1:], dtype) for a in (u, v, r)]
+    for piece in sample_passes(offsets, rows, u, v, r, size=chunk or PASS_CHUNK):
+        take = sample_rows(offsets, rows[piece])
+        lo, hi = int(sub_offsets[piece.start]), int(sub_offsets[piece.stop])
+        for copy, source in zip(copies, (u, v, r)):
+            copy[lo:hi] = source[take]
+    return (sub_offsets, *_arrays(*copies))
+
+
+def compact_selection(offsets, u, v, r, sel):
+    """The samples of the lumitexels ``sel`` as a table of their own, for a fit that reads them
+    tens of times: ``(offsets, u, v, r, arange(n))`` (:func:`gather_samples`), or the inputs as
+    they are when ``sel`` is not a strictly increasing subset holding at most half the samples.
+
+    A cluster's members are spread over the whole table: read in place, each of a fit's
+    evaluations walked a 2 GB mapped table at 2048² (and left all of it resident, 2.2 GB of
+    the fit stage's peak); the copy is a few MB. The samples keep their order, so every sum,
+    and the fit, is the same.
+    """
+    sel = np.asarray(sel, dtype=np.int64)
+    if len(sel) == 0 or len(sel) == len(offsets) - 1 or np.any(np.diff(sel) <= 0):
+        return offsets, u, v, r, sel
+    if 2 * sample_count(offsets, sel) > int(offsets[-1]):
+        return offsets, u, v, r, sel
+    return (*gather_samples(offsets, u, v, r, sel), np.arange(len(sel), dtype=np.int64))
+
+
 def readonly(a: np.ndarray) -> np.ndarray:
     """A read-only view of ``a`` (no copy): how the kernels take the sample data.
 
@@ -1053,7 +1091,7 @@ def fit_brdf(offsets, u, v, r, sel=None, lobes: int = 1, init=None,
     -------
     BrdfFit
     """
-    sel = _sel(offsets, sel)
+    offsets, u, v, r, sel = compact_selection(offsets, u, v, r, _sel(offsets, sel))
     u, v, r = _arrays(u, v, r)
     mat = error_matrix(intensity_weight)
     ones = np.ones((len(sel), 1))

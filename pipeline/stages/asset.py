@@ -210,9 +210,10 @@ def write_maps(folder: Path, inputs: AssetInputs, config: Config) -> Maps:
     index_path = textures.write_index(folder / f"index.{config.index_format}", index)
 
     clusters = inputs.shape[0]
-    weight_paths = []
-    for c, texture in textures.weight_textures(index, weight_image, surface, clusters, config.gutter):
-        weight_paths.append(textures.write_float(folder / f"weights_{c:02d}.exr", texture))
+    weight_paths = [textures.write_float(folder / f"weights_{c:02d}.exr", texture)
+                    for c, texture in textures.weight_textures(index, weight_image, surface, clusters, config.gutter)]
+    # (a comprehension, not a loop: a loop variable would keep the last map's buffer, 0.5 GB at
+    # 2048², alive through the preview fit, the stage's peak)
 
     if config.preview == "fitted":
         values = textures.fitted_preview_values(inputs.basis_params, cluster_image, weight_image, surface)

@@ -293,3 +293,56 @@ def test_a_pass_over_mapped_samples_leaves_only_what_it_did_not_read_resident(tm
                                   errors[:100])
     ft.release_pages(u, (0, len(u) // 2))
     assert resident_mb("RssFile") - before < 10
+
+
+def test_gather_in_slices_copies_the_rows_samples_of_a_mapped_table(tmp_path):
+    # the thinned copies are gathered slice by slice from the memory-mapped table (its pages
+    # released after each): the same samples, in the rows' order, as one fancy-indexed gather
+    rng = np.random.default_rng(3)
+    counts = rng.integers(0, 6, 500)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    mapped = []
+    for name, width in (("u", 3), ("v", 3), ("r", 4)):
+        np.save(tmp_path / f"{name}.npy", rng.random((int(offsets[-1]), width), dtype=np.float32))
+        mapped.append(np.load(tmp_path / f"{name}.npy", mmap_mode="r"))
+    rows = np.sort(rng.choice(500, 123, replace=False)).astype(np.int64)
+    take = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in rows])
+    sub_offsets, *copies = ft.gather_samples(offsets, *mapped, rows, chunk=7)
+    np.testing.assert_array_equal(sub_offsets, np.concatenate([[0], np.cumsum(counts[rows])]))
+    for copy, source in zip(copies, mapped):
+        assert copy.dtype == np.float32 and not copy.flags.writeable
+        np.testing.assert_array_equal(copy, np.asarray(source)[take])
+
+
+def test_fit_of_a_subset_is_the_same_on_its_compact_copy(monkeypatch):
+    # fit_brdf fits a sorted subset on a copy of its samples (compact_selection): the same
+    # parameters and error, bit for bit, as reading them in place from the whole table
+    data = sy.make_lumitexels(2, 40, 30, samples=(5, 9), seed=4)
+    sel = np.sort(np.random.default_rng(1).choice(len(data.offsets) - 1, 200, replace=False)).astype(np.int64)
+    compact = ft.compact_selection(data.offsets, data.u, data.v, data.r, sel)
+    assert len(compact[0]) == len(sel) + 1 and compact[-1].tolist() == list(range(len(sel)))
+    assert ft.compact_selection(data.offsets, data.u, data.v, data.r, sel[::-1])[1] is data.u  # unsorted: as is
+    copied = ft.fit_brdf(data.offsets, data.u, data.v, data.r, sel, maxeval=60)
+    monkeypatch.setattr(ft, "compact_selection", lambda offsets, u, v, r, sel: (offsets, u, v, r, sel))
+    in_place = ft.fit_brdf(data.offsets, data.u, data.v, data.r, sel, maxeval=60)
+    np.testing.assert_array_equal(copied.params, in_place.params)
+    assert copied.error == in_place.error and copied.samples == in_place.samples
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="Linux resident-set figures")
+def test_a_fit_of_a_spread_subset_leaves_no_mapped_page_resident(tmp_path, resident_mb):
+    # every 10th lumitexel of a mapped table touches every one of its pages: fitted in place,
+    # the whole table stayed resident (2.2 GB of the 2048² fit stage's peak)
+    d = sy.make_lumitexels(2, width=64, height=64, samples=(6, 9), seed=4)
+    many = 6_000_000 // len(d.u)
+    offsets = np.concatenate([[0], np.cumsum(np.tile(np.diff(d.offsets), many))])
+    for name, a in (("u", d.u), ("v", d.v), ("r", d.r)):
+        np.save(tmp_path / f"{name}.npy", np.tile(a, (many, 1)))
+    u, v, r = (np.load(tmp_path / f"{name}.npy", mmap_mode="r") for name in "uvr")
+    before = resident_mb("RssFile")
+    spread = np.arange(0, len(offsets) - 1, 10, dtype=np.int64)
+    fit = ft.fit_brdf(offsets, u, v, r, spread, maxeval=3, start_evals=2)
+    assert fit.samples == ft.sample_count(offsets, spread) and np.isfinite(fit.error)
+    assert resident_mb("RssFile") - before < 10
+    float(u[::1000].sum())  # the check can fail: reading maps pages back in
+    assert resident_mb("RssFile") - before > 20

@@ -459,6 +459,25 @@ def test_preview_colour_is_the_albedo_of_a_dielectric_and_the_lobe_of_a_metal():
     np.testing.assert_allclose(ramp, [0.0, 0.5, 1.0], atol=1e-12)
 
 
+def test_fitted_preview_in_chunks_is_the_fit_of_every_texel_at_once(monkeypatch):
+    """The GGX fallback is fitted in chunks of texels (bounded memory): the same maps as one
+    call on every surface texel, whatever the chunk size."""
+    rng = np.random.default_rng(5)
+    n = 1.0 + 60.0 * rng.random((2, 2, 1, 3))
+    cz = np.full((2, 2, 1, 3), 0.97)
+    basis = lafortune.join_params(0.3 * rng.random((2, 2, 3)), -cz, cz, n)  # (C=2, B=2, 3, P)
+    cluster = rng.integers(0, 2, (9, 11))
+    weights = rng.random((9, 11, 2)).astype(np.float32)
+    surface = rng.random((9, 11)) < 0.7
+    whole = textures.fitted_preview_values(basis, cluster, weights, surface)
+    monkeypatch.setattr(textures, "PREVIEW_FIT_CHUNK", 5)  # not a divisor of the texel count
+    chunked = textures.fitted_preview_values(basis, cluster, weights, surface)
+    assert whole.keys() == chunked.keys()
+    for key in whole:
+        np.testing.assert_array_equal(chunked[key], whole[key])
+    assert whole["residual"][surface].max() > 0 and (whole["residual"][~surface] == 0).all()
+
+
 def test_lobe_albedo_is_the_normal_incidence_integral():
     cz, n = 0.95, 30.0
     theta = np.linspace(0, np.pi / 2, 20001)

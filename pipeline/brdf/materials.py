@@ -127,10 +127,10 @@ class MaterialFitConfig:
     (0 = plain NNLS, the seed's)."""
     projection: Literal["auto", "surface", "texture"] = "auto"
     """How eq. 7 is regularised: "auto" (surface when lumitexels have fewer than
-    ``surface_below_samples`` samples on average and the BRDFs have one lobe, else texture: the
-    surface bases move a BRDF's lobes together, so a sharp and a broad lobe cannot), "surface"
-    (:mod:`surface_projection`: clusters of one material share a basis of diffuse channels and
-    lobe widths, lobe weights pooled over the surface with a Gaussian of ``surface_sigma``, lobe
+    ``surface_below_samples`` samples on average and the BRDFs have one lobe, else texture: on
+    measured two-lobe BRDFs the surface projection was not better overall, see docs/stages.md), "surface" (:mod:`surface_projection`: clusters of one material share a
+    basis of diffuse channels and lobe widths, a broader second lobe a basis of its own, lobe
+    weights pooled over the surface with a Gaussian of ``surface_sigma``, the sharpest lobe's
     peak fixed per cluster with ``fixed_peak``; needs surface positions) or "texture" (the
     seed's per-cluster bases of :mod:`projection`, pooled in texture space over
     ``projection_radius``, then PFA)."""
@@ -357,7 +357,7 @@ def nearest_measured(position, counts):
 
 def _shots_of(offsets, sample_shot, rows) -> np.ndarray:
     """The shots of the samples of the lumitexels ``rows`` (a copy, in the order of
-    :func:`surface_projection.gather_samples`), the mapped input's pages then released as
+    :func:`fitting.gather_samples`), the mapped input's pages then released as
     ``gather_samples`` releases the samples'."""
     shots = np.asarray(sample_shot)[ft.sample_rows(ft._offsets(offsets), rows)]
     ft.release_pages(sample_shot)
@@ -443,7 +443,7 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
         if rows is not None:
             if not usable:
                 return None
-            return ft.split_by_shot(*sp.gather_samples(offsets, u, v, r, rows), _shots_of(offsets, sample_shot, rows),
+            return ft.split_by_shot(*ft.gather_samples(offsets, u, v, r, rows), _shots_of(offsets, sample_shot, rows),
                                     cfg.cluster_folds)
         if not split_memo:
             split_memo.append(ft.split_by_shot(offsets, u, v, r, sample_shot, cfg.cluster_folds) if usable else None)
@@ -501,8 +501,8 @@ def fit_materials(offsets, u, v, r, texel, config: MaterialFitConfig = MaterialF
 
     mode = cfg.projection
     if mode == "auto":
-        # the group bases of the surface projection hold one lobe shape per width (all lobes of
-        # a BRDF scaled together, its peak fixed): a sharp and a broad lobe need the seed's bases
+        # two lobes: the seed's bases (the surface bases with their shoulder relit merl_gourd
+        # |M| = 4 at 1.151 against 1.077, automatic |M| at 1.213 against 1.221: not better overall)
         few_samples = len(counts) and counts.mean() < cfg.surface_below_samples
         mode = "surface" if few_samples and lobes == 1 else "texture"
     if mode not in ("surface", "texture"):
@@ -582,9 +582,10 @@ def _share_lobe_shapes(params, cluster, offsets, u, v, r, cfg: MaterialFitConfig
     for k in range(len(out)):  # a handful of clusters
         members = ft.select_lumitexels(offsets, u, v, cfg.refit_size, seed=cfg.seed + 401 + k,
                                        candidates=np.flatnonzero(cluster == k))
-        rows = ft.sample_rows(offsets, members)
-        out[k] = pl.share_lobe_shapes(out[k], np.asarray(u[rows]), np.asarray(v[rows]), np.asarray(r[rows]),
-                                      cfg.lobe_margin)
+        # gathered slice by slice, the mapped pages released: a cluster's members are spread
+        # over the whole table (all of it resident at once otherwise: 2.4 GB at 2048²)
+        _, su, sv, sr = ft.gather_samples(offsets, u, v, r, members)
+        out[k] = pl.share_lobe_shapes(out[k], su, sv, sr, cfg.lobe_margin)
     return out
 
 
@@ -927,7 +928,7 @@ def _project_on_surface(params, cluster, offsets, u, v, r, position, sample_shot
     thinned = sp.thinned_lumitexels(len(cluster)) if sample_shot is not None else None
     group_ridge = None
     if thinned is not None:  # a large object: validation and safeguard on a thinned copy
-        sub_offsets, sub_u, sub_v, sub_r = sp.gather_samples(offsets, u, v, r, thinned)
+        sub_offsets, sub_u, sub_v, sub_r = ft.gather_samples(offsets, u, v, r, thinned)
         sub_shot = _shots_of(offsets, sample_shot, thinned)
         sub_n = ft.uncensored_count(sub_offsets, sub_r)
         sub_rms, _ = _rms(params[:, None], ones[thinned], cluster[thinned], sub_offsets, sub_u, sub_v, sub_r, sub_n)

@@ -105,8 +105,29 @@ def material_groups(cluster_params, colour_tolerance: float = 0.15, brightness_t
     return group.astype(np.int64)  # numbered in order of each group's first cluster
 
 
+def free_bases(lobes: int) -> int:
+    """Bases of a group basis outside its fixed lobe peak (:func:`group_bases`): the three
+    diffuse ones and, with ``lobes`` > 1, one per broader lobe."""
+    return DIFFUSE_BASES + max(int(lobes), 1) - 1
+
+
+def sharpest_first(params: np.ndarray) -> np.ndarray:
+    """BRDFs ``(C, 3, P)`` with each one's lobes reordered by exponent (mean over channels),
+    sharpest first (the same BRDFs: eq. 2 sums its lobes). float64."""
+    rho_d, cxy, cz, n = lf.split_params(np.asarray(params, dtype=np.float64))  # lobes (C, K, 3)
+    order = np.argsort(-n.mean(axis=-1), axis=1, kind="stable")[:, :, None]  # (C, K, 1)
+    return lf.join_params(rho_d, *(np.take_along_axis(x, order, axis=1) for x in (cxy, cz, n)))
+
+
 def group_bases(cluster_params, group, delta: float = 0.25, widths_count: int = LOBE_WIDTHS):
     """Per-cluster bases shared by the clusters of a group, and each cluster's own weights.
+
+    With one lobe: three diffuse bases and W widths of the lobe at the group's peak. With K > 1
+    lobes (a sharp core and a broad shoulder, as measured metals have), the sharpest lobe takes
+    the W widths and every other lobe one basis of its own (the group's mean shape, exponent and
+    peak), outside the fixed peak (:func:`free_bases`): each texel weighs its shoulder freely, and
+    the core's width and the shoulder's strength move apart. (Scaling all lobes of a BRDF
+    together at one peak, the rule before, could not: on merl_gourd blotches, p99.9 x 12.6.)
 
     Parameters
     ----------
@@ -117,48 +138,88 @@ def group_bases(cluster_params, group, delta: float = 0.25, widths_count: int = 
 
     Returns
     -------
-    basis : (C, 3 + W, 3, P) float64: rho_d of the group in channel 0, 1, 2 alone (no lobe), then
-        the group's lobes (each lobe's mean shape ``(c_xy, c_z) / max(|c_xy|, |c_z|)`` and peak) at
-        W exponents evenly spaced in log.
-    nbasis : (C,) int64, all 3 + W.
-    prior : (C, 3 + W) float64, weights that reproduce each cluster's BRDF approximately in its
-        basis (its rho_d per channel; its exponent interpolated between the two nearest lobe
-        widths, in log): the ridge target where nothing is measured.
+    basis : (C, F + W, 3, P) float64, F = :func:`free_bases` (K): rho_d of the group in channel
+        0, 1, 2 alone (no lobe), the broader lobes one by one, then the sharpest lobe (its mean
+        shape ``(c_xy, c_z) / max(|c_xy|, |c_z|)`` and peak) at W exponents evenly spaced in log.
+    nbasis : (C,) int64, all F + W.
+    prior : (C, F + W) float64, weights that reproduce each cluster's BRDF approximately in its
+        basis (its rho_d per channel; its broader lobes' peaks relative to the group's; its
+        sharpest exponent interpolated between the two nearest widths, in log): the ridge
+        target where nothing is measured.
     """
-    cp = np.asarray(cluster_params, dtype=np.float64)
-    n_c, _, p = cp.shape
+    cp = sharpest_first(cluster_params)
+    n_c = len(cp)
     if widths_count < 2:
         raise ValueError(f"lobe widths must be at least 2, got {widths_count}")
-    b = DIFFUSE_BASES + widths_count
-    basis = np.zeros((n_c, b, 3, p))
+    k_lobes = lf.lobe_count(cp)
+    free = free_bases(k_lobes)
+    b = free + widths_count
+    basis = np.zeros((n_c, b, 3, cp.shape[-1]))  # a lobe a basis does not hold: base 0, value 0
     prior = np.zeros((n_c, b))
     rho_d, cxy, cz, n = lf.split_params(cp)  # (C, 3), (C, K, 3) each
     for g in np.unique(group):  # loop over groups (a handful)
         members = np.flatnonzero(group == g)
         rho_g = rho_d[members].mean(axis=0)
-        log_n = np.log(np.maximum(n[members], 1e-6))  # (m, K, 3)
-        # a lobe's peak is lobe_base^N; its shape is (cxy, cz) / lobe_base
-        base = np.maximum(np.swapaxes(lf.lobe_base(cp[members]), -1, -2), 1e-12)  # (m, K, 3)
-        log_peak = _log_peak(cp[members]).mean(axis=0)  # (K, 3)
-        shape_xy, shape_z = (cxy[members] / base).mean(axis=0), (cz[members] / base).mean(axis=0)
-        widths = np.linspace(log_n.min(axis=(0, 2)) + np.log(1 - delta),
-                             log_n.max(axis=(0, 2)) + np.log(1 + delta), widths_count)  # (W, K)
-        for k in members:
-            for c in range(3):
-                basis[k, c, c, 0] = rho_g[c]
-                prior[k, c] = rho_d[k, c] / rho_g[c] if rho_g[c] > 0 else 0.0
-            for j in range(widths_count):
-                exponent = np.exp(widths[j])[:, None] * np.ones((1, 3))  # (K, 3)
+        # diffuse basis c: the group's rho_d in channel c alone, no lobe
+        basis[members, :DIFFUSE_BASES] = lf.join_params(np.diag(rho_g), *np.zeros((3, DIFFUSE_BASES, k_lobes, 3)))
+        prior[members, :DIFFUSE_BASES] = np.divide(rho_d[members], rho_g, out=np.zeros((len(members), 3)),
+                                                   where=rho_g > 0)
+        for lobe in range(1, k_lobes):  # the broader lobes: one basis each
+            shoulder = _mean_lobe(cp, members, lobe, alive_only=True)
+            if shoulder is not None:
+                shape_xy, shape_z, exponent, weight, log_peak, _ = shoulder
                 lobe_base = np.exp(log_peak / exponent)
-                basis[k, DIFFUSE_BASES + j] = lf.join_params(np.zeros(3), shape_xy * lobe_base,
-                                                             shape_z * lobe_base, exponent)
-            own = np.log(np.maximum(n[k], 1e-6)).mean()
-            grid = widths.mean(axis=1)
-            j = int(np.clip(np.searchsorted(grid, own), 1, widths_count - 1))
-            a = float(np.clip((own - grid[j - 1]) / max(grid[j] - grid[j - 1], 1e-12), 0.0, 1.0))
-            prior[k, DIFFUSE_BASES + j - 1] = 1.0 - a
-            prior[k, DIFFUSE_BASES + j] = a
+                basis[members, DIFFUSE_BASES + lobe - 1] = _lobe_brdf(k_lobes, lobe, shape_xy * lobe_base,
+                                                                      shape_z * lobe_base, exponent)
+                prior[members, DIFFUSE_BASES + lobe - 1] = weight
+        # the sharpest lobe at W widths, at the group's peak
+        shape_xy, shape_z, _, _, log_peak, log_n = _mean_lobe(cp, members, 0)
+        widths = np.linspace(log_n.min() + np.log(1 - delta), log_n.max() + np.log(1 + delta), widths_count)
+        for j in range(widths_count):
+            exponent = np.full(3, np.exp(widths[j]))
+            lobe_base = np.exp(log_peak / exponent)
+            basis[members, free + j] = _lobe_brdf(k_lobes, 0, shape_xy * lobe_base, shape_z * lobe_base, exponent)
+        own = log_n.mean(axis=1)  # (m,) each member's sharpest exponent, in log
+        j = np.clip(np.searchsorted(widths, own), 1, widths_count - 1)
+        a = np.clip((own - widths[j - 1]) / np.maximum(widths[j] - widths[j - 1], 1e-12), 0.0, 1.0)
+        prior[members, free + j - 1] = 1.0 - a
+        prior[members, free + j] = a
     return basis, np.full(n_c, b, np.int64), prior
+
+
+def _mean_lobe(params, members, lobe: int, alive_only: bool = False):
+    """Lobe ``lobe`` of the BRDFs ``params[members]`` (C, 3, P) averaged over them: its shape
+    ``(cxy, cz) / max(|cxy|, cz)`` and log peak per channel, and each member's weight (its peak
+    over the mean's, mean over channels) and log exponents ``(m, 3)``. ``alive_only``: over the
+    members whose lobe is alive (the others weigh 0), None when none is.
+
+    Returns
+    -------
+    shape_xy, shape_z (3,); exponent (3,), the mean in log; weight (m,); log_peak (3,);
+    log_n (m', 3) over the members averaged.
+    """
+    members = np.asarray(members)
+    base = np.swapaxes(lf.lobe_base(params[members]), -1, -2)[:, lobe]  # (m, 3)
+    alive = np.any(base > 0, axis=1) if alive_only else np.ones(len(members), bool)
+    if not alive.any():
+        return None
+    _, cxy, cz, n = lf.split_params(params[members[alive]])
+    base = np.maximum(base[alive], 1e-12)
+    log_peak_each = _log_peak(params[members[alive]])[:, lobe]  # (m', 3)
+    log_peak = log_peak_each.mean(axis=0)
+    log_n = np.log(np.maximum(n[:, lobe], 1e-6))
+    weight = np.zeros(len(members))
+    weight[alive] = np.exp((log_peak_each - log_peak).mean(axis=1))
+    shape_xy, shape_z = (cxy[:, lobe] / base).mean(axis=0), (cz[:, lobe] / base).mean(axis=0)
+    return shape_xy, shape_z, np.exp(log_n.mean(axis=0)), weight, log_peak, log_n
+
+
+def _lobe_brdf(lobes: int, lobe: int, cxy, cz, n) -> np.ndarray:
+    """A BRDF ``(3, 1 + 3 lobes)`` with no diffuse term and only lobe ``lobe`` (per-channel
+    ``cxy, cz, n (3,)``), the others zero."""
+    parts = np.zeros((3, lobes, 3))  # cxy, cz, n (K, 3) each
+    parts[:, lobe] = cxy, cz, n
+    return lf.join_params(np.zeros(3), *parts)
 
 
 def surface_voxels(position, group_of_lumitexel, voxel: float):
@@ -299,7 +360,8 @@ def _fill_symmetric_rows(indptr, first, second, weight, diagonal, indices, data,
         data[lo:hi] = vals
 
 
-def interpolation_matrix(centre, voxel_group, points, point_group, voxel: float, k: int = 8) -> sparse.csr_matrix:
+def interpolation_matrix(centre, voxel_group, points, point_group, voxel: float, k: int = 8,
+                         trees: dict | None = None) -> sparse.csr_matrix:
     """``(n, V)`` sparse weights of the ``k`` nearest voxel centres of each point's group
     (Gaussian of width one voxel, rows summing to 1): smooth where a nearest-voxel lookup would
     leave voxel-sized steps. ``matrix @ values (V, q)`` interpolates.
@@ -307,14 +369,20 @@ def interpolation_matrix(centre, voxel_group, points, point_group, voxel: float,
     Parameters
     ----------
     centre : (V, 3) float; voxel_group : (V,) int; points : (n, 3) float; point_group : (n,) int.
+    trees : optional dict, group -> (its voxels, their k-d tree), filled and reused: a caller
+        that asks for the same voxels piece by piece builds each tree once (the same answers).
     """
     points = np.asarray(points, np.float64)
+    trees = {} if trees is None else trees
     rows, cols, vals = [], [], []
     for g in np.unique(point_group):
-        vox = np.flatnonzero(voxel_group == g)
+        if g not in trees:
+            vox = np.flatnonzero(voxel_group == g)
+            trees[g] = (vox, cKDTree(centre[vox]))
+        vox, tree = trees[g]
         pts = np.flatnonzero(point_group == g)
         kk = min(k, len(vox))
-        dist, idx = cKDTree(centre[vox]).query(points[pts], k=kk, workers=-1)  # every core: the same answers
+        dist, idx = tree.query(points[pts], k=kk, workers=-1)  # every core: the same answers
         dist, idx = dist.reshape(len(pts), kk), idx.reshape(len(pts), kk)
         w = np.exp(-0.5 * (dist / voxel) ** 2) + 1e-300
         rows.append(np.repeat(pts, kk))
@@ -337,10 +405,12 @@ class SurfacePyramid:
     ----------
     position : (L, 3) float; group_of_lumitexel : (L,) int; sigma : pooling width (scene units);
     levels : widths in units of ``sigma``, coarse to fine; voxels_per_sigma : voxel = width / this.
+    free : the bases' :func:`free_bases`, for every solve's fixed peak.
     """
 
     def __init__(self, position, group_of_lumitexel, cluster_of_lumitexel, sigma: float, levels=(1.0,),
-                 voxels_per_sigma: float = 2.5):
+                 voxels_per_sigma: float = 2.5, free: int = DIFFUSE_BASES):
+        self.free = int(free)  # bases outside the fixed peak (:func:`free_bases`)
         self.group = np.asarray(group_of_lumitexel, np.int64)
         self.cluster = np.asarray(cluster_of_lumitexel, np.int64)
         n_lum = len(self.group)
@@ -370,6 +440,7 @@ class SurfacePyramid:
         self.finest = before
         self.position = np.asarray(position)  # as given (float32: half the memory); rows are converted
         self._interpolation = (None, None)
+        self._finest_trees = {}  # the finest level's k-d trees per group, for every piece (:meth:`interpolation`)
 
     def pool(self, stack) -> list:
         """Pooled normal equations: each whole cluster's ``(C, S)``, then each level's ``(V_l, S)``.
@@ -426,13 +497,14 @@ class SurfacePyramid:
             points = slice(None) if rows is None else rows
             centre, voxel_group, voxel = self.finest
             self._interpolation = (key, interpolation_matrix(centre, voxel_group, self.position[points],
-                                                             self.group[points], voxel))
+                                                             self.group[points], voxel, trees=self._finest_trees))
         return self._interpolation[1]
 
     def level_weights(self, pooled, cluster_prior, nbasis, ridge: float, fixed_peak: bool = True) -> np.ndarray:
         """The solves of :meth:`targets` before the lumitexels: the finest level's ``(V, B)``
         (each lumitexel's cluster solve ``(L, B)`` without levels)."""
-        weights = _solve_pooled(pooled[0], cluster_prior, np.arange(self.n_clusters), nbasis, ridge, fixed_peak)
+        weights = _solve_pooled(pooled[0], cluster_prior, np.arange(self.n_clusters), nbasis, ridge, fixed_peak,
+                                self.free)
         weights = weights[self.cluster]  # (L, B)
         for level_pooled, (voxel_of, blur, voxel_cluster, link) in zip(pooled[1:], self.levels):
             if link is None:
@@ -443,7 +515,7 @@ class SurfacePyramid:
                 prior = (blur @ (_sum_matrix(voxel_of, blur.shape[0]) @ weights)) / self.first_count[:, None]
             else:
                 prior = link @ weights
-            weights = _solve_pooled(level_pooled, prior, voxel_cluster, nbasis, ridge, fixed_peak)
+            weights = _solve_pooled(level_pooled, prior, voxel_cluster, nbasis, ridge, fixed_peak, self.free)
         return weights
 
 
@@ -464,7 +536,8 @@ def _sum_matrix(index, n_out: int) -> sparse.csc_matrix:
     return sparse.csc_matrix((np.ones(n), np.asarray(index), np.arange(n + 1)), shape=(n_out, n))
 
 
-def _solve_pooled(stack, prior, cluster, nbasis, ridge: float, fixed_peak: bool = True) -> np.ndarray:
+def _solve_pooled(stack, prior, cluster, nbasis, ridge: float, fixed_peak: bool = True,
+                  free: int = DIFFUSE_BASES) -> np.ndarray:
     """Solve pooled normal equations, pulled towards ``prior`` by a ridge relative to their mean
     diagonal (see :func:`projection.ridge_nnls`).
 
@@ -478,6 +551,7 @@ def _solve_pooled(stack, prior, cluster, nbasis, ridge: float, fixed_peak: bool 
     stack : (V, B(B+1)/2 + B) pooled normal equations (:func:`projection.stack_normal_equations`),
         or the ``(a, rhs)`` of :func:`_unstacked`.
     prior : (V, B) float; cluster : (V,) int, a cluster standing for each (it gives the basis size).
+    free : the bases outside the fixed peak (:func:`free_bases`).
 
     Returns
     -------
@@ -489,8 +563,8 @@ def _solve_pooled(stack, prior, cluster, nbasis, ridge: float, fixed_peak: bool 
         return pj.prior_solve(a, rhs, cluster, nbasis, prior, float(ridge))
     # the lobe sum (peak) stays the prior's: a pooled solve with a free peak trades it against
     # the width along the tails, as a texel's does (see :func:`_own_solve`)
-    return pj.prior_solve(a, rhs, cluster, nbasis, prior, float(ridge), DIFFUSE_BASES,
-                          prior[:, DIFFUSE_BASES:].sum(axis=1), PEAK_PENALTY)
+    return pj.prior_solve(a, rhs, cluster, nbasis, prior, float(ridge), free, prior[:, free:].sum(axis=1),
+                          PEAK_PENALTY)
 
 
 def _unstacked(pooled) -> list:
@@ -500,14 +574,21 @@ def _unstacked(pooled) -> list:
     return [pj.unstack_normal_equations(np.asarray(stack, dtype=np.float64)) for stack in pooled]
 
 
+#: How much harder than the sharpest lobe's a broader lobe's weight is pulled to the pooled one
+#: in each lumitexel's solve (:func:`_own_solve`). Measured on merl_gourd, ``--projection
+#: surface``: x1 (as free as the core's mix) relit |M| = 4 at 1.138 and automatic |M| at 1.253
+#: (p99.9 x 1.92), x10 1.148 / 1.215 (x 1.46), x100 1.151 / 1.213 (x 1.35); the shoulder per
+#: texel without a pull (the diffuse's ridge) 1.466 / 2.414 (blotches, x 6.6).
+SHOULDER_RIDGE = 100.0
+
 #: weight of the fixed-peak constraint ``sum(lobe weights) = peak`` against the lumitexel's data
 #: (times its mean normal-matrix diagonal): a penalty large enough to hold the sum to ~1e-4.
 PEAK_PENALTY = 1e4
 
 
-def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak):
+def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_peak, free: int = DIFFUSE_BASES):
     """Each lumitexel's eq. 7 pulled to its pooled ``target``, with the fixed peak (see module)
-    as a constraint of the solve.
+    as a constraint of the solve on the bases from ``free`` on (:func:`free_bases`).
 
     (The peak was once fixed by rescaling the solved lobe weights afterwards. A texel's samples
     rarely reach its peak, so the free solve trades peak against width along the tail, and the
@@ -519,23 +600,25 @@ def _own_solve(ata, atb, cluster, nbasis, target, prior_l, fine_ridge, fixed_pea
     # only a little (albedo detail is measured well by every texel's samples)
     strength = np.full(b, pj.DEFAULT_RIDGE)
     strength[DIFFUSE_BASES:] = float(fine_ridge)
+    # a broader lobe's weight is its neighbourhood's (pooled): a texel's few samples pin a broad
+    # shoulder poorly and trade it against its diffuse term (see SHOULDER_RIDGE)
+    strength[DIFFUSE_BASES:free] = SHOULDER_RIDGE * float(fine_ridge)
     target = np.asarray(target, dtype=np.float64)
     if not fixed_peak:
         return pj.prior_solve(ata, atb, cluster, nbasis, target, strength)
-    lobes = slice(DIFFUSE_BASES, b)
-    want = np.ascontiguousarray(prior_l[:, lobes].sum(axis=1))
+    want = np.ascontiguousarray(prior_l[:, free:b].sum(axis=1))
     # the pooled target's lobe mix at the fixed peak: where the texel says nothing, the ridge
     # keeps that mix (a plain ridge would shift every lobe weight by the same amount instead,
     # towards the widest and the narrowest lobes)
-    target = _with_lobe_sum(target, want, prior_l)
-    weights = pj.prior_solve(ata, atb, cluster, nbasis, target, strength, DIFFUSE_BASES, want, PEAK_PENALTY)
-    return _with_lobe_sum(weights, want, prior_l)  # the penalty holds the sum to ~1e-4: make it exact
+    target = _with_lobe_sum(target, want, prior_l, free)
+    weights = pj.prior_solve(ata, atb, cluster, nbasis, target, strength, free, want, PEAK_PENALTY)
+    return _with_lobe_sum(weights, want, prior_l, free)  # the penalty holds the sum to ~1e-4: make it exact
 
 
-def _with_lobe_sum(weights, want, fallback):
-    """``weights (L, B)`` with the lobe weights scaled to sum to ``want (L,)``; rows without lobe
-    weight take the lobe weights of ``fallback (L, B)``. Returns a new array."""
-    lobes = slice(DIFFUSE_BASES, weights.shape[1])
+def _with_lobe_sum(weights, want, fallback, free: int = DIFFUSE_BASES):
+    """``weights (L, B)`` with the peak's lobe weights (from ``free`` on) scaled to sum to
+    ``want (L,)``; rows without them take those of ``fallback (L, B)``. Returns a new array."""
+    lobes = slice(free, weights.shape[1])
     have = weights[:, lobes].sum(axis=1)
     out = weights.copy()
     out[:, lobes] *= np.where(have > 1e-9, want / np.maximum(have, 1e-9), 0.0)[:, None]
@@ -600,7 +683,8 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
     group_l = np.asarray(group, np.int64)[cluster]
     n_groups = int(np.max(group)) + 1
     candidates = np.atleast_1d(np.asarray(ridge, dtype=np.float64))
-    pyramid = SurfacePyramid(position, group_l, cluster, sigma, levels, voxels_per_sigma)
+    free = free_bases(lf.lobe_count(basis))
+    pyramid = SurfacePyramid(position, group_l, cluster, sigma, levels, voxels_per_sigma, free)
     cluster_prior = np.asarray(prior, dtype=np.float64)
     validate = group_ridge is None and len(candidates) > 1 and sample_shot is not None
     # censored samples are linearised at each cluster's own BRDF (slot 0 here is a diffuse basis);
@@ -612,7 +696,7 @@ def project_surface(basis, nbasis, prior, group, cluster, offsets, u, v, r, posi
         """Weights of every lumitexel (or of ``rows``, whose ``ata_``/``atb_`` these are)."""
         target = pyramid.targets(pooled_, cluster_prior, nbasis, value, fixed_peak, rows)
         mine = cluster if rows is None else cluster[rows]
-        return _own_solve(ata_, atb_, mine, nbasis, target, cluster_prior[mine], fine_ridge, fixed_peak)
+        return _own_solve(ata_, atb_, mine, nbasis, target, cluster_prior[mine], fine_ridge, fixed_peak, free)
 
     # without shots to validate on (or a group the folds say nothing about): the candidate
     # nearest the projection's usual ridge
@@ -694,7 +778,7 @@ def _solve_in_chunks(basis, nbasis, cluster, offsets, u, v, r, intensity_weight,
                 continue
             at = rows[mine]
             chunk[mine] = _own_solve(ata[mine], atb[mine], cluster[at], nbasis, pyramid.at(solves, rows, mine),
-                                     reference[cluster[at]], fine_ridge, fixed_peak)
+                                     reference[cluster[at]], fine_ridge, fixed_peak, pyramid.free)
         weights[rows] = chunk
         sse[rows] = pj.lumitexel_sse(basis, nbasis, cluster[rows], offsets, u, v, r, chunk, sel=rows,
                                      values=values)[:, 0]
@@ -746,16 +830,6 @@ def validation_rows(group_l, n_groups: int, limit: int = VALIDATION_LUMITEXELS, 
     return np.sort(np.concatenate(rows)).astype(np.int64) if rows else np.zeros(0, np.int64)
 
 
-def gather_samples(offsets, u, v, r, rows):
-    """The samples of lumitexels ``rows`` as arrays of their own: (offsets, u, v, r)."""
-    counts = offsets[rows + 1] - offsets[rows]
-    take = ft.sample_rows(offsets, rows)
-    sub_offsets = ft._offsets(np.concatenate([[0], np.cumsum(counts)]))
-    copies = ft._arrays(u[take], v[take], r[take])
-    ft.release_samples(offsets, rows, u, v, r)
-    return (sub_offsets, *copies)
-
-
 def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, folds, intensity_weight,
                        ata, atb, group_l, n_groups, candidates, pyramid, weights_for, reference) -> np.ndarray:
     """Held-out SSE per group and candidate ridge, ``(G, n_candidates)``, over shot folds, on
@@ -788,7 +862,7 @@ def _validation_scores(basis, nbasis, cluster, offsets, u, v, r, sample_shot, fo
         np.subtract(ata, ata_t, out=ata_t)  # training = all - held out
         np.subtract(atb, atb_t, out=atb_t)
         pooled_t = _unstacked(pyramid.pool(pj.stack_normal_equations(ata_t, atb_t)))  # for every candidate
-        scored = gather_samples(held_offsets, held_u, held_v, held_r, rows)
+        scored = ft.gather_samples(held_offsets, held_u, held_v, held_r, rows)
         for g in range(n_groups):  # a handful of groups
             held_total[g] += ft.uncensored_count(held_offsets, held_r, np.flatnonzero(group_l == g))
             held_scored[g] += ft.uncensored_count(held_offsets, held_r, rows[group_l[rows] == g])

@@ -51,6 +51,61 @@ def test_group_bases_prior_reproduces_each_cluster():
         assert np.median(np.abs(f_basis - f_true) / f_true) < 0.05
 
 
+
+def _core_and_shoulder(core_n, shoulder_peak, swap=False):
+    """A metal of two lobes: a sharp core (gold's colour at ``core_n``) and a broad shoulder
+    (N = 12) peaking at ``shoulder_peak`` per channel; ``swap`` stores the shoulder first."""
+    core = _with_exponent(GOLD, core_n)[:, 1:4]
+    base = shoulder_peak ** (1.0 / 12.0)
+    shoulder = np.stack([-base * np.ones(3), base * np.ones(3), np.full(3, 12.0)], axis=1)
+    lobes = (shoulder, core) if swap else (core, shoulder)
+    return np.concatenate([GOLD[:, :1], *lobes], axis=1)
+
+
+def test_two_lobe_group_bases_keep_the_shoulder_apart_from_the_core():
+    """With two lobes the sharpest one takes the widths and the broader one a basis of its own,
+    outside the fixed peak (stored in either order): the prior reproduces each cluster, and a
+    region whose shoulder is twice its cluster's gets that from its samples while the core's
+    peak stays fixed; its texels keep it (their shoulder pulled to the region's,
+    ``SHOULDER_RIDGE``). (All lobes scaled together at one peak, the rule before, cannot.)"""
+    from pipeline.brdf import projection as pj
+    clusters = np.stack([_core_and_shoulder(70.0, 0.3), _core_and_shoulder(140.0, 0.3, swap=True)])
+    basis, nbasis, prior = sp.group_bases(clusters, np.array([0, 0]))
+    free = sp.free_bases(2)
+    assert free == 4 and basis.shape == (2, free + sp.LOBE_WIDTHS, 3, 7)
+    assert np.all(basis[:, 3, :, 1:4] == 0) and np.all(basis[:, 3, :, 4] < 0)  # the shoulder basis: lobe 2 only
+    assert np.all(basis[:, free:, :, 4:6] == 0)  # the width bases: the core only
+    assert np.all(np.diff(basis[0, free:, 0, 3]) > 0)  # at increasing exponents
+    rng = np.random.default_rng(0)
+    u = sy._hemisphere(rng, 3000)
+    v = sy._around(rng, u * [-1.0, -1.0, 1.0], 0.3)
+    for k in range(2):
+        f_basis = sum(prior[k, j] * lf.evaluate(basis[k, j], u, v) for j in range(nbasis[k]))
+        f_true = lf.evaluate(clusters[k], u, v)
+        np.testing.assert_allclose(prior[k, free:].sum(), 1.0)  # the core's peak is the cluster's
+        assert np.median(np.abs(f_basis - f_true) / f_true) < 0.05
+    # a region of cluster 0 whose shoulder is twice as strong, seen away from the core: 30 texels'
+    # equations pooled (the surface projection's levels), then one texel's own solve towards them
+    truth = _core_and_shoulder(70.0, 0.6)
+    mirror = u * [-1.0, -1.0, 1.0]
+    angle = np.degrees(np.arccos(np.clip(np.sum(v * mirror, axis=1), -1, 1)))
+    keep = np.flatnonzero((angle > 15) & (u[:, 2] > 0.3) & (v[:, 2] > 0.3))[:300]
+    su, sv = u[keep], v[keep]
+    r = lf.evaluate(truth, su, sv) * su[:, 2:3]
+    texels = np.zeros(30, np.int32)
+    offsets = np.arange(0, 301, 10, dtype=np.int64)
+    ata, atb = pj.normal_equations(basis, nbasis, texels, offsets, su, sv, r)
+    pooled = pj.stack_normal_equations(ata.sum(axis=0)[None], atb.sum(axis=0)[None])
+    fit = lambda w: np.abs(sum(w[j] * lf.evaluate(basis[0, j], su, sv) for j in range(nbasis[0])) * su[:, 2:3] - r).sum()
+    region = sp._solve_pooled(pooled, prior[[0]], texels[:1], nbasis, 0.001, True, free)[0]
+    np.testing.assert_allclose(region[free:].sum(), prior[0, free:].sum(), rtol=1e-3)  # the core's peak
+    assert region[3] == pytest.approx(2.0 * prior[0, 3], rel=0.1)
+    # holding every lobe basis to one peak (one lobe's layout) cannot follow it
+    held_all = sp._solve_pooled(pooled, prior[[0]], texels[:1], nbasis, 0.001, True, 3)[0]
+    assert fit(region) < 0.5 * fit(held_all)
+    own = sp._own_solve(ata[:1], atb[:1], texels[:1], nbasis, region[None], prior[[0]], 0.01, True, free)[0]
+    assert own[3] == pytest.approx(region[3], rel=0.05)  # a texel keeps its region's shoulder
+
 def _plane_capture(seed=0, size=30, seen=10):
     """Lumitexels on a plane; only the columns < ``seen`` have samples near their mirror lobe.
 
@@ -284,3 +339,25 @@ def test_most_frequent_value_per_index_takes_the_lowest_of_equally_frequent():
     index = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2, 1])
     value = np.array([2, 2, 1, 0, 3, 1, 0, 0, 1, 3])  # 2: values 0 and 1 twice each
     np.testing.assert_array_equal(sp._most_frequent(index, value, 4, 4), [2, 3, 0, 0])
+
+
+
+def test_interpolation_reuses_its_trees_and_gives_the_same_weights():
+    """The finest level's k-d trees are built once per group for all pieces (issue 19: 1093
+    builds, 2.6 s, at 2048²): the same matrix as without the cache, piece by piece."""
+    rng = np.random.default_rng(5)
+    centre = rng.uniform(0, 1, (400, 3))
+    voxel_group = rng.integers(0, 3, 400)
+    points = rng.uniform(0, 1, (1000, 3))
+    point_group = rng.integers(0, 3, 1000)
+    whole = sp.interpolation_matrix(centre, voxel_group, points, point_group, 0.1)
+    trees = {}
+    pieces = [sp.interpolation_matrix(centre, voxel_group, points[rows], point_group[rows], 0.1, trees=trees)
+              for rows in np.array_split(np.arange(1000), 4)]
+    assert sorted(trees) == [0, 1, 2]
+    first = {g: id(tree) for g, (_, tree) in trees.items()}
+    again = sp.interpolation_matrix(centre, voxel_group, points[:10], point_group[:10], 0.1, trees=trees)
+    assert {g: id(tree) for g, (_, tree) in trees.items()} == first  # built once
+    stacked = sp.sparse.vstack(pieces).toarray()
+    np.testing.assert_array_equal(stacked, whole.toarray())
+    np.testing.assert_array_equal(again.toarray(), whole[:10].toarray())

@@ -112,4 +112,32 @@ def run(ctx, config: MaterialFitConfig) -> dict:
     if fit.pooling_ridge:
         log.info("fit: surface projection, material group / pooling ridge per cluster: %s",
                  ", ".join(f"{g}/{r:g}" for g, r in zip(fit.material_group, fit.pooling_ridge)))
+    for message in projection_warnings(config.projection, fit.projection, figures["samples_per_lumitexel"],
+                                       config.surface_below_samples):
+        log.warning("fit: %s", message)
     return figures
+
+
+def projection_warnings(requested: str, used: str, samples_per_lumitexel: float, surface_below: float) -> list[str]:
+    """What a user who asked for a projection should know about the one the fit used.
+
+    Parameters
+    ----------
+    requested : the config's ``projection`` ("auto", "surface" or "texture"); used : the fit's.
+    samples_per_lumitexel : mean samples per lumitexel; surface_below : the config's
+        ``surface_below_samples``.
+
+    Returns
+    -------
+    list of str, empty when there is nothing to say.
+    """
+    if requested != "surface":
+        return []
+    if used != "surface":
+        return ["the surface projection was asked for but its safeguard rejected it (its held-out error was "
+                "many times the cluster BRDFs'): the texture projection was used"]
+    if samples_per_lumitexel >= surface_below:
+        return [f"the surface projection on {samples_per_lumitexel:.1f} samples per lumitexel: it is made for "
+                f"sparse captures (projection=auto takes it below {surface_below:g}); on dense ones the texture "
+                "projection usually predicts new light better (docs/stages.md)"]
+    return []

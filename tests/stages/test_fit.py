@@ -113,3 +113,13 @@ def test_ball_fit_converges(tmp_path, ball_dir):
     figures = result["figures"]
     assert np.isfinite(figures["rms_pfa"])
     assert figures["rms_projected"] < figures["rms_single"]
+
+
+def test_a_requested_surface_projection_says_when_it_was_not_used_or_not_made_for_the_capture():
+    from pipeline.stages.fit import projection_warnings
+    assert projection_warnings("auto", "texture", 30.0, 16.0) == []
+    assert projection_warnings("surface", "surface", 6.5, 16.0) == []
+    rejected = projection_warnings("surface", "texture", 6.5, 16.0)
+    assert len(rejected) == 1 and "rejected" in rejected[0]
+    dense = projection_warnings("surface", "surface", 30.0, 16.0)
+    assert len(dense) == 1 and "30.0 samples" in dense[0] and "below 16" in dense[0]

@@ -38,6 +38,7 @@ def precompile() -> float:
     """Run the fit on synthetic lumitexels in every mode the stage uses; seconds taken."""
     from .brdf import fitting as ft
     from .brdf import ggx
+    from .brdf import lafortune as lf
     from .brdf.materials import MaterialFitConfig, fit_materials
 
     start = time.perf_counter()
@@ -50,4 +51,8 @@ def precompile() -> float:
     for config in configs:
         fit = fit_materials(*arrays, data.texel, config, position=position, censored=censored, sample_shot=sample_shot)
     ggx.fit_blends(fit.basis_params, fit.cluster, fit.weights)  # the asset stage's fallback fit
+    # one BRDF on read-only float32 samples, as plausibility.share_lobe_shapes evaluates it on a
+    # cluster's gathered copy when a channel's highlight is reshaped (the synthetic set never
+    # needs that: the demo's fit compiled it, a few seconds of its cold start)
+    lf.radiance(fit.cluster_params[0], arrays[1], arrays[2])
     return time.perf_counter() - start

@@ -431,6 +431,10 @@ def preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, weight_i
     return {key: value.astype(np.float32) for key, value in out.items()}
 
 
+#: Texels per call of the preview's GGX fit (:func:`fitted_preview_values`).
+PREVIEW_FIT_CHUNK = 1 << 20
+
+
 def fitted_preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, weight_image: np.ndarray,
                           surface: np.ndarray) -> dict[str, np.ndarray]:
     """UsdPreviewSurface (metallic workflow) inputs fitted to every surface texel's BRDF.
@@ -467,7 +471,3 @@ def fitted_preview_values(basis_params: np.ndarray, cluster_image: np.ndarray, w
                             ("ior", fit.ior), ("residual", fit.residual)):
             out[key][r, c] = values
     return out
-
-
-#: Texels per call of the preview's GGX fit (:func:`fitted_preview_values`).
-PREVIEW_FIT_CHUNK = 1 << 20

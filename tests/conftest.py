@@ -146,6 +146,22 @@ def write_json(path: Path, data) -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def prepared_object():
+    """``prepared_object(manifest, out, density)``: ``manifest`` ingested into ``out`` and its
+    lumitexels assembled at ``density``; returns the ``ObjectFolder`` a fit starts from."""
+    from pipeline.cli import main
+    from pipeline.runner import ObjectFolder, run_stage
+    from pipeline.stages import lumitexels
+
+    def prepare(manifest: Path, out: Path, density: float):
+        assert main(["-q", "ingest", str(manifest), "-o", str(out)]) == 0
+        folder = ObjectFolder(next(p for p in out.iterdir() if p.is_dir()))
+        run_stage(folder, "lumitexels", lumitexels.Config(density=density))
+        return folder
+    return prepare
+
+
 @pytest.fixture
 def resident_mb():
     """``resident_mb(field)``: this process's ``/proc/self/status`` figure ``field`` (e.g.

@@ -10,10 +10,6 @@ import json
 import subprocess
 import sys
 
-from pipeline.cli import main
-from pipeline.runner import ObjectFolder, run_stage
-from pipeline.stages import lumitexels as lumitexel_stage
-
 # In a fresh interpreter: the signatures every numba dispatcher of the package holds after
 # precompile, then those the fit stage added. (In this process earlier tests compiled others.)
 CHECK = r"""
@@ -42,10 +38,8 @@ print(json.dumps({k: sorted(v - before.get(k, set())) for k, v in after.items() 
 """
 
 
-def test_the_fit_stage_compiles_nothing_precompile_did_not(tmp_path, synthetic_capture):
-    assert main(["-q", "ingest", str(synthetic_capture), "-o", str(tmp_path)]) == 0
-    folder = ObjectFolder(next(p for p in tmp_path.iterdir() if p.is_dir()))
-    run_stage(folder, "lumitexels", lumitexel_stage.Config(density=0.3))
+def test_the_fit_stage_compiles_nothing_precompile_did_not(tmp_path, synthetic_capture, prepared_object):
+    folder = prepared_object(synthetic_capture, tmp_path, density=0.3)
     done = subprocess.run([sys.executable, "-c", CHECK, str(folder.path)], capture_output=True, text=True, check=True)
     added = json.loads(done.stdout.strip().splitlines()[-1])
     assert added == {}, added

@@ -14,24 +14,15 @@ from scipy.spatial import cKDTree
 
 from pipeline import usdio
 from pipeline.brdf.materials import MaterialFitConfig
-from pipeline.cli import main
-from pipeline.runner import ObjectFolder, run_stage
-from pipeline.stages import lumitexels as lumitexel_stage
+from pipeline.runner import run_stage
 
 REPORT_KEYS = ("lumitexels", "samples_per_lumitexel", "clusters", "basis", "rms_single",
                "rms_clusters", "rms_projected", "rms_pfa", "cluster_params")
 
 
-def _prepared(manifest, out, density):
-    assert main(["-q", "ingest", str(manifest), "-o", str(out)]) == 0
-    folder = ObjectFolder(next(p for p in out.iterdir() if p.is_dir()))
-    run_stage(folder, "lumitexels", lumitexel_stage.Config(density=density))
-    return folder
-
-
 @pytest.fixture(scope="module")
-def blob_folder(tmp_path_factory, blob_dir):
-    return _prepared(blob_dir / "capture.json", tmp_path_factory.mktemp("fit_blob"), density=0.3)
+def blob_folder(tmp_path_factory, blob_dir, prepared_object):
+    return prepared_object(blob_dir / "capture.json", tmp_path_factory.mktemp("fit_blob"), density=0.3)
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +31,9 @@ def blob_truth(blob_dir):
 
 
 @pytest.fixture(scope="module")
-def synth_folder(tmp_path_factory, synthetic_capture):
+def synth_folder(tmp_path_factory, synthetic_capture, prepared_object):
     """The synthetic blob after lumitexels, for the stage's contract (report, layer)."""
-    return _prepared(synthetic_capture, tmp_path_factory.mktemp("fit_synth"), density=0.3)
+    return prepared_object(synthetic_capture, tmp_path_factory.mktemp("fit_synth"), density=0.3)
 
 
 def _truth_figures(folder, truth):
@@ -107,8 +98,8 @@ def test_fit_report_and_layer(synth_folder):
     assert arrays["weights"].shape[0] == report["lumitexels"] and np.all(np.asarray(arrays["weights"]) >= 0)
 
 
-def test_ball_fit_converges(tmp_path, ball_dir):
-    folder = _prepared(ball_dir / "capture.json", tmp_path, density=0.5)
+def test_ball_fit_converges(tmp_path, ball_dir, prepared_object):
+    folder = prepared_object(ball_dir / "capture.json", tmp_path, density=0.5)
     result = run_stage(folder, "fit", MaterialFitConfig())
     figures = result["figures"]
     assert np.isfinite(figures["rms_pfa"])
